@@ -1,0 +1,491 @@
+"""Shared core of the five training scripts: TSP/CVRP environments and the Attention Model policy.
+
+What is here (read top to bottom):
+  1. envs by name (`make_env("tsp100")`), training-instance generators, and the fixed
+     validation/test sets of Kool et al. (2019), regenerated bit for bit from their numpy seeds;
+  2. the dynamics: a small `State`, `init_state`, `step_state` (feasibility mask), `tour_cost`
+     and `check_tours` (raises on an invalid solution);
+  3. the Attention Model (Kool, van Hoof & Welling, "Attention, Learn to Solve Routing Problems!",
+     ICLR 2019): encoder, step-by-step decoder (sampling / greedy / forced start nodes) and a
+     parallel scorer that re-evaluates given actions in one pass;
+  4. the greedy evaluator.
+
+Conventions. An instance batch is a dict of tensors: TSP {"locs": (B, n, 2)}; CVRP
+{"locs": (B, n + 1, 2), "demand": (B, n + 1)} with node 0 the depot (demand 0) and demands divided
+by the vehicle capacity. A decoding batch holds M trajectories per instance (a GRPO group, POMO's
+starts); every per-trajectory tensor is (B, M, ...), and all M trajectories of an instance query
+one copy of its cached keys. `feasible` is True where a node may be chosen. Cost is the tour
+length (lower is better); the scripts define reward = -cost where they need one.
+"""
+
+import math
+import os
+import re
+from dataclasses import dataclass
+from typing import NamedTuple, Optional
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# ---------------------------------------------------------------------------------------------
+# 1. Environments, generators, fixed datasets
+# ---------------------------------------------------------------------------------------------
+
+# Vehicle capacity per number of customers: Kool et al. (10-100); 200 -> 80 follows the later
+# literature. Any other size takes the capacity of the nearest listed size (ties: the larger).
+CVRP_CAPACITY = {10: 20.0, 20: 30.0, 50: 40.0, 100: 50.0, 200: 80.0}
+
+
+def cvrp_capacity(num_loc: int) -> float:
+    nearest = min(CVRP_CAPACITY, key=lambda size: (abs(size - num_loc), -size))
+    return CVRP_CAPACITY[nearest]
+
+
+@dataclass(frozen=True)
+class Env:
+    name: str  # "tsp50", "cvrp100"
+    problem: str  # "tsp" or "cvrp"
+    num_loc: int  # TSP: cities; CVRP: customers (the depot comes on top)
+    capacity: Optional[float] = None  # CVRP only
+
+    @property
+    def num_nodes(self) -> int:
+        return self.num_loc + (self.problem == "cvrp")
+
+
+def make_env(name: str) -> Env:
+    """`tsp<N>` or `cvrp<N>` with N >= 2 (N customers for CVRP); ValueError on anything else."""
+    match = re.fullmatch(r"(tsp|cvrp)(\d+)", str(name).strip().lower())
+    if match is None or int(match.group(2)) < 2:
+        raise ValueError(
+            f"unknown env {name!r}: expected tsp<N> or cvrp<N> with an integer N >= 2 "
+            "(for example tsp20, tsp50, tsp100, cvrp50, cvrp100)"
+        )
+    problem, num_loc = match.group(1), int(match.group(2))
+    return Env(f"{problem}{num_loc}", problem, num_loc, cvrp_capacity(num_loc) if problem == "cvrp" else None)
+
+
+def generate(env: Env, batch_size: int, device, generator: torch.Generator) -> dict:
+    """Fresh uniform training instances, drawn on `device` from `generator` (same device)."""
+    def rand(*shape):
+        return torch.rand(shape, device=device, generator=generator)
+
+    if env.problem == "tsp":
+        return {"locs": rand(batch_size, env.num_loc, 2)}
+    depot, customers = rand(batch_size, 1, 2), rand(batch_size, env.num_loc, 2)
+    demand = torch.randint(1, 10, (batch_size, env.num_loc), device=device, generator=generator)
+    return _cvrp_instance(depot, customers, demand.float(), env.capacity)
+
+
+def _cvrp_instance(depot, customers, demand, capacity) -> dict:
+    locs = torch.cat([depot, customers], dim=1)  # (B, n + 1, 2), node 0 = depot
+    demand = F.pad(demand / capacity, (1, 0))  # (B, n + 1), the depot's demand is 0
+    return {"locs": locs, "demand": demand}
+
+
+def kool_dataset(env: Env, split: str, size: int = 10_000) -> dict:
+    """The first `size` instances of Kool et al.'s fixed 10K sets ("val": seed 4321, "test": 1234).
+
+    Same legacy numpy draws in the same order as their generate_data.py, so our test costs compare
+    directly with published ones. Returned on the CPU in float32.
+    """
+    seeds = {"val": 4321, "test": 1234}
+    if split not in seeds:
+        raise ValueError(f"unknown split {split!r}: expected one of {sorted(seeds)}")
+    if not 1 <= size <= 10_000:
+        raise ValueError(f"dataset size {size} is out of range: expected 1..10000 (the first K of 10K)")
+    np.random.seed(seeds[split])
+    # The draws must cover the full 10K (numpy fills arrays in order), then we take the first K.
+    if env.problem == "tsp":
+        locs = np.random.uniform(size=(10_000, env.num_loc, 2))
+        return {"locs": torch.tensor(locs[:size], dtype=torch.float32)}
+    depot = np.random.uniform(size=(10_000, 2))
+    customers = np.random.uniform(size=(10_000, env.num_loc, 2))
+    demand = np.random.randint(1, 10, size=(10_000, env.num_loc))
+    as_tensor = lambda a: torch.tensor(a[:size], dtype=torch.float32)  # noqa: E731
+    return _cvrp_instance(as_tensor(depot)[:, None], as_tensor(customers), as_tensor(demand), env.capacity)
+
+
+def index_instances(instance: dict, index) -> dict:
+    """Rows `index` (a slice or index tensor) of every tensor of an instance batch."""
+    return {key: value[index] for key, value in instance.items()}
+
+
+def instances_to(instance: dict, device) -> dict:
+    return {key: value.to(device) for key, value in instance.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. Dynamics, cost, validity
+# ---------------------------------------------------------------------------------------------
+
+class State(NamedTuple):
+    step: int
+    first: torch.Tensor  # (B, M) first node chosen (TSP context)
+    last: torch.Tensor  # (B, M) current node
+    used: torch.Tensor  # (B, M) CVRP: load delivered on the current route, in units of capacity
+    visited: torch.Tensor  # (B, M, nodes) bool
+    feasible: torch.Tensor  # (B, M, nodes) bool, True = may be chosen next
+    done: torch.Tensor  # (B, M) bool
+
+
+# Demands are integers divided by the capacity: sums of such floats can land a hair above 1.
+CAPACITY_EPS = 1e-5
+
+
+def init_state(env: Env, instance: dict, num_traj: int) -> State:
+    locs = instance["locs"]
+    batch, nodes, device = locs.shape[0], locs.shape[1], locs.device
+    zeros = torch.zeros(batch, num_traj, dtype=torch.long, device=device)  # (B, M)
+    visited = torch.zeros(batch, num_traj, nodes, dtype=torch.bool, device=device)  # (B, M, nodes)
+    state = State(0, zeros, zeros, zeros.float(), visited, ~visited, zeros.bool())
+    # CVRP starts at the depot: mask the depot itself (the "not twice in a row" rule).
+    return state._replace(feasible=_feasible(env, instance, state)) if env.problem == "cvrp" else state
+
+
+def _feasible(env: Env, instance: dict, state: State) -> torch.Tensor:
+    if env.problem == "tsp":
+        return ~state.visited
+    demand = instance["demand"][:, None, :]  # (B, 1, nodes)
+    customer_ok = ~state.visited & (state.used[..., None] + demand <= 1.0 + CAPACITY_EPS)
+    customer_ok[..., 0] = False
+    # The depot is allowed unless we stand on it while some customer can still be served; once
+    # everything is delivered it is the only choice, so finished trajectories idle there with
+    # log-prob 0 and a batch of different route lengths ends together.
+    depot_ok = (state.last != 0) | ~customer_ok.any(-1)  # (B, M)
+    return torch.cat([depot_ok[..., None], customer_ok[..., 1:]], dim=-1)
+
+
+def step_state(env: Env, instance: dict, state: State, action: torch.Tensor) -> State:
+    """Apply `action` (B, M) and return the next state."""
+    visited = state.visited.scatter(-1, action[..., None], True)  # (B, M, nodes)
+    first = action if state.step == 0 else state.first
+    used = state.used
+    if env.problem == "cvrp":
+        visited[..., 0] = False  # the depot can be visited again
+        # Returning to the depot refills the vehicle.
+        used = torch.where(action == 0, 0.0, used + instance["demand"].gather(1, action))
+    state = State(state.step + 1, first, action, used, visited, state.feasible, state.done)
+    if env.problem == "tsp":
+        done = visited.all(-1)
+    else:
+        done = visited[..., 1:].all(-1) & (action == 0)
+    return state._replace(feasible=_feasible(env, instance, state), done=done)
+
+
+def tour_cost(env: Env, instance: dict, actions: torch.Tensor) -> torch.Tensor:
+    """Closed tour length per trajectory; actions (B, M, T) -> cost (B, M).
+
+    CVRP: the route starts and ends at the depot; padding with the depot adds nothing.
+    """
+    locs = instance["locs"]  # (B, nodes, 2)
+    if env.problem == "cvrp":
+        actions = F.pad(actions, (1, 0))  # (B, M, T + 1), start at the depot
+    batch, num_traj, steps = actions.shape
+    route = locs.gather(1, actions.reshape(batch, -1, 1).expand(-1, -1, 2))  # (B, M*T, 2)
+    route = route.view(batch, num_traj, steps, 2)  # (B, M, T, 2)
+    return (route - route.roll(-1, dims=2)).norm(dim=-1).sum(-1)  # (B, M), wraps back to the start
+
+
+def check_tours(env: Env, instance: dict, actions: torch.Tensor) -> None:
+    """Raise ValueError naming the first invalid solution: actions (B, M, T) or (B, T)."""
+    if actions.dim() == 2:
+        actions = actions[:, None]
+    batch, num_traj, steps = actions.shape
+    nodes = instance["locs"].shape[1]
+    if actions.min() < 0 or actions.max() >= nodes:
+        raise ValueError(f"{env.name}: actions must be node indices in 0..{nodes - 1}, "
+                         f"got values from {int(actions.min())} to {int(actions.max())}")
+    counts = torch.zeros(batch, num_traj, nodes, dtype=torch.long, device=actions.device)
+    counts.scatter_add_(-1, actions, torch.ones_like(actions))  # (B, M, nodes) visits per node
+    customers = counts if env.problem == "tsp" else counts[..., 1:]
+    bad = (customers != 1).any(-1)  # (B, M)
+    if bad.any():
+        b, m = [int(i) for i in bad.nonzero()[0]]
+        row = customers[b, m]
+        offset = int(env.problem == "cvrp")
+        missed = (row == 0).nonzero().flatten()[:5] + offset
+        repeated = (row > 1).nonzero().flatten()[:5] + offset
+        raise ValueError(f"{env.name}: invalid solution (instance {b}, trajectory {m}): every "
+                         f"{'node' if offset == 0 else 'customer'} must be visited exactly once; "
+                         f"missed {missed.tolist()}, visited more than once {repeated.tolist()}")
+    if env.problem == "cvrp":
+        delivered = instance["demand"][:, None].expand(-1, num_traj, -1).gather(-1, actions).cumsum(-1)
+        t = torch.arange(steps, device=actions.device).expand_as(actions)
+        last_depot = torch.where(actions == 0, t, -1).cummax(-1).values  # (B, M, T)
+        at_last_depot = torch.where(last_depot >= 0, delivered.gather(-1, last_depot.clamp(min=0)), 0.0)
+        load = delivered - at_last_depot  # (B, M, T) load of the current route after each step
+        over = load.amax(-1) > 1.0 + CAPACITY_EPS  # (B, M)
+        if over.any():
+            b, m = [int(i) for i in over.nonzero()[0]]
+            raise ValueError(f"{env.name}: invalid solution (instance {b}, trajectory {m}): a route "
+                             f"delivers {float(load[b, m].max()) * env.capacity:g} units, "
+                             f"more than the capacity {env.capacity:g}")
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. The Attention Model
+# ---------------------------------------------------------------------------------------------
+
+class Normalization(nn.Module):
+    """Batch norm over all nodes of the batch (Kool's default) or instance norm over each instance."""
+
+    def __init__(self, dim: int, kind: str):
+        super().__init__()
+        if kind not in ("batch", "instance"):
+            raise ValueError(f"unknown normalization {kind!r}: expected 'batch' or 'instance'")
+        self.kind = kind
+        self.norm = nn.BatchNorm1d(dim) if kind == "batch" else nn.InstanceNorm1d(dim, affine=True)
+
+    def forward(self, x):  # (B, n, D)
+        if self.kind == "batch":
+            return self.norm(x.reshape(-1, x.shape[-1])).view_as(x)  # (B*n, D) -> (B, n, D)
+        return self.norm(x.transpose(1, 2)).transpose(1, 2)  # (B, D, n) -> (B, n, D)
+
+
+class EncoderLayer(nn.Module):
+    def __init__(self, dim: int, n_heads: int, ff_hidden: int, normalization: str):
+        super().__init__()
+        self.n_heads = n_heads
+        self.qkv = nn.Linear(dim, 3 * dim, bias=False)
+        self.out = nn.Linear(dim, dim, bias=False)
+        self.norm1 = Normalization(dim, normalization)
+        self.ff = nn.Sequential(nn.Linear(dim, ff_hidden), nn.ReLU(), nn.Linear(ff_hidden, dim))
+        self.norm2 = Normalization(dim, normalization)
+
+    def forward(self, x):  # (B, n, D)
+        batch, n, dim = x.shape
+        q, k, v = self.qkv(x).view(batch, n, 3, self.n_heads, -1).permute(2, 0, 3, 1, 4)  # 3 x (B, H, n, d)
+        heads = F.scaled_dot_product_attention(q, k, v)  # (B, H, n, d)
+        x = self.norm1(x + self.out(heads.transpose(1, 2).reshape(batch, n, dim)))
+        return self.norm2(x + self.ff(x))
+
+
+class Cache(NamedTuple):
+    """Per-instance decoder tensors, computed once from the node embeddings."""
+    nodes: torch.Tensor  # (B, n, D) node embeddings
+    graph: torch.Tensor  # (B, 1, D) projected graph embedding (fixed context)
+    glimpse_key: torch.Tensor  # (B, H, n, D/H)
+    glimpse_val: torch.Tensor  # (B, H, n, D/H)
+    logit_key: torch.Tensor  # (B, n, D)
+
+    def detach(self) -> "Cache":
+        return Cache(*(t.detach() for t in self))
+
+
+class Decoded(NamedTuple):
+    actions: torch.Tensor  # (B, M, T) long
+    log_likelihood: torch.Tensor  # (B, M) float32, sum of log-probs of the chosen actions
+    entropy: torch.Tensor  # (B, M, T) float32, entropy of each step's distribution
+
+
+class AttentionModel(nn.Module):
+    """Kool et al.'s AM: n_layers of MHA + FF encoder, glimpse decoder with tanh clipping."""
+
+    def __init__(self, env: Env, embed_dim: int = 128, n_layers: int = 6, n_heads: int = 8,
+                 ff_hidden: int = 512, normalization: str = "batch", tanh_clipping: float = 10.0):
+        super().__init__()
+        if embed_dim % n_heads != 0:
+            raise ValueError(f"embed_dim {embed_dim} must be divisible by n_heads {n_heads}")
+        self.env, self.n_heads, self.tanh_clipping = env, n_heads, tanh_clipping
+        if env.problem == "tsp":
+            self.init_embed = nn.Linear(2, embed_dim)
+            # Stands in for (first, last) node embeddings at the first step.
+            self.placeholder = nn.Parameter(torch.empty(2 * embed_dim).uniform_(-1, 1))
+            context_dim = 2 * embed_dim  # first and last node
+        else:
+            self.depot_embed = nn.Linear(2, embed_dim)
+            self.init_embed = nn.Linear(3, embed_dim)  # x, y, demand / capacity
+            context_dim = embed_dim + 1  # last node and remaining capacity
+        self.layers = nn.ModuleList(
+            [EncoderLayer(embed_dim, n_heads, ff_hidden, normalization) for _ in range(n_layers)])
+        self.project_nodes = nn.Linear(embed_dim, 3 * embed_dim, bias=False)
+        self.project_graph = nn.Linear(embed_dim, embed_dim, bias=False)
+        self.project_step = nn.Linear(context_dim, embed_dim, bias=False)
+        self.project_out = nn.Linear(embed_dim, embed_dim, bias=False)
+
+    # -- encoder ------------------------------------------------------------------------------
+    def encode(self, instance: dict) -> Cache:
+        locs = instance["locs"]
+        if self.env.problem == "tsp":
+            x = self.init_embed(locs)  # (B, n, D)
+        else:
+            customers = torch.cat([locs[:, 1:], instance["demand"][:, 1:, None]], dim=-1)  # (B, n, 3)
+            x = torch.cat([self.depot_embed(locs[:, :1]), self.init_embed(customers)], dim=1)  # (B, n+1, D)
+        for layer in self.layers:
+            x = layer(x)
+        batch, n, dim = x.shape
+        glimpse_key, glimpse_val, logit_key = self.project_nodes(x).chunk(3, dim=-1)  # 3 x (B, n, D)
+        split_heads = lambda t: t.view(batch, n, self.n_heads, -1).transpose(1, 2)  # noqa: E731 (B, H, n, D/H)
+        graph = self.project_graph(x.mean(1, keepdim=True))  # (B, 1, D)
+        return Cache(x, graph, split_heads(glimpse_key), split_heads(glimpse_val), logit_key.contiguous())
+
+    # -- one decoding step for any number M of queries per instance ----------------------------
+    def log_probs(self, cache: Cache, first, last, used, at_start, feasible, temperature: float = 1.0):
+        """Log-probs over nodes, float32 (B, M, n). All tensors are per query: first/last/used/
+        at_start (B, M), feasible (B, M, n). M may be G trajectories (step loop) or G*T steps."""
+        nodes = cache.nodes
+        gather = lambda idx: nodes.gather(1, idx[..., None].expand(-1, -1, nodes.shape[-1]))  # noqa: E731 (B, M, D)
+        if self.env.problem == "tsp":
+            context = torch.cat([gather(first), gather(last)], dim=-1)  # (B, M, 2D)
+            context = torch.where(at_start[..., None], self.placeholder.to(context.dtype), context)
+        else:
+            context = torch.cat([gather(last), (1.0 - used)[..., None].to(nodes.dtype)], dim=-1)  # (B, M, D+1)
+        query = cache.graph + self.project_step(context)  # (B, M, D)
+        batch, num_q, dim = query.shape
+        query = query.view(batch, num_q, self.n_heads, -1).transpose(1, 2)  # (B, H, M, D/H)
+        # Glimpse: multi-head attention of the context over the feasible nodes only.
+        glimpse = F.scaled_dot_product_attention(query, cache.glimpse_key, cache.glimpse_val,
+                                                 attn_mask=feasible[:, None])  # (B, H, M, D/H)
+        glimpse = self.project_out(glimpse.transpose(1, 2).reshape(batch, num_q, dim))  # (B, M, D)
+        # Single-head logits in float32 even under autocast: tanh clipping and log-softmax are
+        # where fp16 loses the small probability differences the policy gradient lives on.
+        logits = torch.matmul(glimpse.float(), cache.logit_key.float().transpose(1, 2)) / math.sqrt(dim)  # (B, M, n)
+        logits = self.tanh_clipping * torch.tanh(logits)
+        logits = logits.masked_fill(~feasible, float("-inf"))  # the one place the mask becomes -inf
+        return torch.log_softmax(logits / temperature, dim=-1)
+
+    # -- step-by-step decoding -------------------------------------------------------------------
+    def decode(self, instance: dict, cache: Cache, decode_type: str = "sample", num_traj: int = 1,
+               multistart: bool = False, temperature: float = 1.0) -> Decoded:
+        """Build M = num_traj solutions per instance with the step loop.
+
+        decode_type "sample" draws from the policy at `temperature`, "greedy" takes the argmax.
+        multistart: trajectory m starts at a forced node (TSP: node m; CVRP: customer m + 1); the
+        forced first step has log-prob 0. Since nodes are i.i.d., the first M nodes are as random
+        a choice of distinct starts as any.
+        """
+        if decode_type not in ("sample", "greedy"):
+            raise ValueError(f"unknown decode_type {decode_type!r}: expected 'sample' or 'greedy'")
+        env = self.env
+        batch, device = instance["locs"].shape[0], instance["locs"].device
+        if multistart and num_traj > env.num_loc:
+            raise ValueError(f"{num_traj} start nodes requested but {env.name} has only {env.num_loc}")
+        state = init_state(env, instance, num_traj)
+        # TSP ends after exactly n steps; CVRP after at most 2n (a depot visit after each customer).
+        max_steps = env.num_loc if env.problem == "tsp" else 2 * env.num_loc
+        actions, log_likelihood, entropy = [], 0.0, []
+        for t in range(max_steps):
+            if multistart and t == 0:
+                start = torch.arange(num_traj, device=device) + (env.problem == "cvrp")
+                action = start.expand(batch, num_traj)  # (B, M)
+                log_p_action = step_entropy = torch.zeros(batch, num_traj, device=device)
+            else:
+                logp = self.log_probs(cache, state.first, state.last, state.used,
+                                      torch.full_like(state.done, t == 0), state.feasible, temperature)
+                if decode_type == "greedy":
+                    action = logp.argmax(-1)  # (B, M)
+                else:
+                    # Gumbel-max sampling: argmax(logp - log E), E ~ Exp(1); no host sync.
+                    action = (logp - torch.empty_like(logp).exponential_().log()).argmax(-1)  # (B, M)
+                log_p_action = logp.gather(-1, action[..., None]).squeeze(-1)  # (B, M)
+                step_entropy = -(logp.exp() * logp.masked_fill(~state.feasible, 0.0)).sum(-1)  # (B, M)
+            state = step_state(env, instance, state, action)
+            actions.append(action)
+            log_likelihood = log_likelihood + log_p_action
+            entropy.append(step_entropy)
+            # The CVRP done check syncs with the device; only test it once a finish is possible.
+            if env.problem == "cvrp" and t >= env.num_loc and bool(state.done.all()):
+                break
+        return Decoded(torch.stack(actions, -1), log_likelihood, torch.stack(entropy, -1))
+
+    # -- parallel scoring of given actions ------------------------------------------------------
+    def score(self, instance: dict, cache: Cache, actions: torch.Tensor, multistart: bool = False,
+              temperature: float = 1.0):
+        """Log-likelihood (B, M) and per-step entropy (B, M, T) of given actions (B, M, T).
+
+        Every step's context and mask follow from the actions, so the dynamics are replayed
+        without the model and all M*T decoding steps are scored in one batched pass. Returns the
+        same values as `decode` gave when it produced these actions (to float32 rounding).
+        """
+        env = self.env
+        batch, num_traj, steps = actions.shape
+        state = init_state(env, instance, num_traj)
+        records = []
+        for t in range(steps):
+            records.append((state.first, state.last, state.used, state.feasible))
+            state = step_state(env, instance, state, actions[..., t])
+        first, last, used, feasible = (torch.stack(r, dim=2) for r in zip(*records))  # (B, M, T[, n])
+        at_start = torch.zeros_like(first, dtype=torch.bool)
+        at_start[:, :, 0] = True
+        flat = lambda x: x.reshape(batch, num_traj * steps, *x.shape[3:])  # noqa: E731 (B, M*T[, n])
+        logp = self.log_probs(cache, flat(first), flat(last), flat(used), flat(at_start), flat(feasible),
+                              temperature).view(batch, num_traj, steps, -1)  # (B, M, T, n)
+        log_p_actions = logp.gather(-1, actions[..., None]).squeeze(-1)  # (B, M, T)
+        entropy = -(logp.exp() * logp.masked_fill(~feasible, 0.0)).sum(-1)  # (B, M, T)
+        if multistart:  # the forced first step is not the policy's choice
+            log_p_actions, entropy = log_p_actions[..., 1:], F.pad(entropy[..., 1:], (1, 0))
+        return log_p_actions.sum(-1), entropy
+
+    def forward(self, instance: dict, decode_type: str = "sample", num_traj: int = 1,
+                multistart: bool = False, temperature: float = 1.0, actions=None) -> Decoded:
+        """Encode, then decode (actions=None) or score the given actions (B, M, T)."""
+        cache = self.encode(instance)
+        if actions is None:
+            return self.decode(instance, cache, decode_type, num_traj, multistart, temperature)
+        log_likelihood, entropy = self.score(instance, cache, actions, multistart, temperature)
+        return Decoded(actions, log_likelihood, entropy)
+
+
+# ---------------------------------------------------------------------------------------------
+# 4. Greedy evaluation
+# ---------------------------------------------------------------------------------------------
+
+@torch.no_grad()
+def evaluate(policy: AttentionModel, instances: dict, batch_size: int = 1024, device=None,
+             num_starts: int = 0, amp_dtype: Optional[torch.dtype] = None) -> torch.Tensor:
+    """Greedy cost per instance (CPU tensor, float32), checking every solution with `check_tours`.
+
+    num_starts > 0: multi-start greedy (POMO), the best of that many forced starts per instance.
+    The policy runs in eval mode (batch-norm running statistics) and gets its mode back after.
+    """
+    device = torch.device(device) if device is not None else next(policy.parameters()).device
+    was_training = policy.training
+    policy.eval()
+    env, costs = policy.env, []
+    try:
+        for begin in range(0, instances["locs"].shape[0], batch_size):
+            batch = instances_to(index_instances(instances, slice(begin, begin + batch_size)), device)
+            with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+                out = policy(batch, "greedy", num_traj=max(num_starts, 1), multistart=num_starts > 0)
+            check_tours(env, batch, out.actions)
+            costs.append(tour_cost(env, batch, out.actions).min(dim=1).values.cpu())  # (B,) best start
+    finally:
+        policy.train(was_training)
+    return torch.cat(costs)
+
+
+# ---------------------------------------------------------------------------------------------
+# 5. Small run utilities shared by the scripts
+# ---------------------------------------------------------------------------------------------
+
+def resolve_device(device: str, dtype: str):
+    """('auto' | 'cpu' | 'cuda[:i]', 'auto' | 'fp32' | 'fp16' | 'bf16') -> (torch.device, autocast dtype
+    or None for plain float32). 'auto' means CUDA with fp16 autocast where CUDA exists, else CPU fp32."""
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        device = torch.device(device)
+    except RuntimeError:
+        raise ValueError(f"unknown device {device!r}: expected auto, cpu, cuda or cuda:<index>") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"unsupported device {str(device)!r}: expected auto, cpu, cuda or cuda:<index>")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {device} was asked for but CUDA is not available here: use --device cpu")
+    if dtype == "auto":
+        dtype = "fp16" if device.type == "cuda" else "fp32"
+    amp = {"fp32": None, "fp16": torch.float16, "bf16": torch.bfloat16}
+    if dtype not in amp:
+        raise ValueError(f"unknown dtype {dtype!r}: expected auto, fp32, fp16 or bf16")
+    if device.type == "cpu" and dtype != "fp32":
+        raise ValueError(f"--dtype {dtype} needs CUDA; on the CPU use --dtype fp32")
+    return device, amp[dtype]
+
+
+def save_atomic(obj, path: str) -> None:
+    """torch.save to a temporary file, then rename: a crash mid-write leaves the old file intact."""
+    tmp = f"{path}.tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)

@@ -1,0 +1,293 @@
+"""REINFORCE with a greedy rollout baseline (Kool, van Hoof & Welling, "Attention, Learn to Solve
+Routing Problems!", ICLR 2019), as RL4CO runs it in "Baseline-Free Policy Optimization for Neural
+Combinatorial Optimization".
+
+One sampled solution per instance; advantage = C_greedy(x) - C(tau), where C_greedy is the cost of a
+frozen copy of the policy decoding greedily. During the first `bl_warmup_epochs` the baseline is
+blended with an exponential moving average of the batch cost (beta 0.8; epoch 0 uses it alone). At
+each epoch end the policy replaces the frozen copy if it is better on a baseline evaluation set by a
+one-sided paired t-test (p < 0.05). One gradient update per batch.
+
+Usage:
+    python reinforce.py --env tsp100 --seed 42
+    python reinforce.py --env tsp20 --epochs 3 --train-size 20000 --val-size 1000 --test-size 1000
+    tensorboard --logdir runs
+"""
+
+import copy
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+from common import AttentionModel, evaluate, generate, kool_dataset, make_env, resolve_device, save_atomic, tour_cost
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment (the algorithm), part of the run name"""
+    env: str = "tsp50"
+    """the problem: tsp<N> or cvrp<N> (N customers), e.g. tsp50, tsp100, cvrp50, cvrp100"""
+    seed: int = 42
+    """seed of python, numpy, torch and the training-instance generator"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    device: str = "auto"
+    """auto (cuda if available, else cpu), cpu, cuda or cuda:<index>"""
+    dtype: Literal["auto", "fp32", "fp16", "bf16"] = "auto"
+    """autocast precision: auto = fp16 on CUDA (with a GradScaler), fp32 on the CPU"""
+    epochs: int = 100
+    """number of training epochs"""
+    train_size: int = 100_000
+    """fresh training instances per epoch (the last batch may be smaller)"""
+    batch_size: int = 256
+    """training instances per batch"""
+    lr: float = 1e-4
+    """Adam learning rate"""
+    max_grad_norm: float = 1.0
+    """gradient norm clipping threshold"""
+    n_layers: int = 6
+    """encoder layers of the Attention Model"""
+    n_heads: int = 8
+    """attention heads"""
+    embed_dim: int = 128
+    """embedding dimension"""
+    normalization: Literal["batch", "instance"] = "batch"
+    """normalization in the encoder layers"""
+    val_size: int = 10_000
+    """validation instances: the first K of Kool et al.'s fixed set (seed 4321)"""
+    test_size: int = 10_000
+    """test instances: the first K of Kool et al.'s fixed set (seed 1234)"""
+    eval_batch_size: int = 1024
+    """batch size of greedy evaluation"""
+    run_dir: str = "runs"
+    """folder that receives runs/<run_name>/ with TensorBoard logs, checkpoints and result.json"""
+
+    # Algorithm specific arguments
+    bl_warmup_epochs: int = 1
+    """epochs of blending the exponential baseline into the rollout baseline (0: rollout only)"""
+    bl_ema_beta: float = 0.8
+    """decay of the exponential moving-average baseline used during warm-up"""
+    bl_alpha: float = 0.05
+    """significance level of the one-sided paired t-test that replaces the baseline policy"""
+    bl_eval_size: int = 10_000
+    """fresh instances on which the policy and the baseline policy are compared each epoch"""
+    rl4co_eval_mode: bool = False
+    """reproduce RL4CO: after epoch 0 train with the policy in eval mode (batch-norm stats frozen)"""
+
+    # to be filled in runtime
+    num_batches_per_epoch: int = 0
+    """batches per epoch (computed)"""
+    updates_per_batch: int = 0
+    """gradient updates per batch (computed)"""
+    total_gradient_updates: int = 0
+    """planned gradient updates of the whole run (computed)"""
+
+
+def reinforce_loss(cost: torch.Tensor, baseline_cost: torch.Tensor, log_likelihood: torch.Tensor):
+    """Policy-gradient loss of Sec. 3.2: -mean((b(x) - C(tau)) * log pi(tau|x)).
+
+    The advantage is baseline cost minus sampled cost (= R(tau) - b_R(x) with R = -C), so a tour
+    cheaper than the baseline has a positive advantage and its log-likelihood is pushed up.
+    Returns (loss, advantage); the advantage carries no gradient.
+    """
+    advantage = (baseline_cost - cost).detach()  # (B,)
+    return -(advantage * log_likelihood).mean(), advantage
+
+
+def exponential_baseline(previous, batch_mean_cost: torch.Tensor, beta: float) -> torch.Tensor:
+    """Kool's warm-up baseline: the first batch's mean cost, then beta * previous + (1 - beta) * mean."""
+    batch_mean_cost = batch_mean_cost.detach()
+    return batch_mean_cost if previous is None else beta * previous + (1.0 - beta) * batch_mean_cost
+
+
+def warmup_alpha(epoch: int, warmup_epochs: int) -> float:
+    """Weight of the rollout baseline in epoch `epoch` (0-based): 0 at epoch 0, 1 after warm-up."""
+    return 1.0 if warmup_epochs <= 0 else min(1.0, epoch / warmup_epochs)
+
+
+def one_sided_paired_ttest(candidate: torch.Tensor, baseline: torch.Tensor):
+    """(t, p) of the paired t-test with H1: mean(candidate) < mean(baseline).
+
+    p is taken from the normal CDF instead of Student's t: with the default 10,000 pairs (9,999
+    degrees of freedom) the two differ by less than 1e-4 in p, and we need no scipy.
+    """
+    diff = (candidate - baseline).double()  # (n,)
+    std = diff.std() if diff.numel() > 1 else diff.new_tensor(0.0)
+    if std == 0:
+        t = -math.inf if diff.mean() < 0 else (math.inf if diff.mean() > 0 else 0.0)
+    else:
+        t = float(diff.mean() / (std / math.sqrt(diff.numel())))
+    return t, 0.5 * math.erfc(-t / math.sqrt(2.0))
+
+
+class RolloutBaseline:
+    """Frozen greedy policy + its costs on an evaluation set; replaced when the policy beats it."""
+
+    def __init__(self, policy, env, args, generator, device, amp_dtype):
+        self.env, self.args, self.generator, self.device, self.amp_dtype = env, args, generator, device, amp_dtype
+        self.ema = None
+        self.update(policy)
+
+    def update(self, policy):
+        self.policy = copy.deepcopy(policy).eval().requires_grad_(False)
+        # A fresh evaluation set at every replacement, so the next test is not on the data it won on.
+        self.eval_set = generate(self.env, self.args.bl_eval_size, self.device, self.generator)
+        self.eval_costs = evaluate(self.policy, self.eval_set, self.args.eval_batch_size, amp_dtype=self.amp_dtype)
+
+    @torch.no_grad()
+    def __call__(self, instance, cost, epoch):
+        """Baseline cost for a batch: (B,) or a scalar broadcast over it."""
+        alpha = warmup_alpha(epoch, self.args.bl_warmup_epochs)
+        rollout = ema = 0.0
+        if alpha < 1.0:
+            self.ema = ema = exponential_baseline(self.ema, cost.mean(), self.args.bl_ema_beta)
+        if alpha > 0.0:
+            with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.amp_dtype is not None):
+                actions = self.policy(instance, "greedy").actions  # (B, 1, T)
+            rollout = tour_cost(self.env, instance, actions)[:, 0]  # (B,)
+        return alpha * rollout + (1.0 - alpha) * ema
+
+    def epoch_callback(self, policy):
+        """Compare the policy with the frozen one; replace it if better at p < bl_alpha."""
+        candidate = evaluate(policy, self.eval_set, self.args.eval_batch_size, amp_dtype=self.amp_dtype)
+        t, p = one_sided_paired_ttest(candidate, self.eval_costs)
+        info = {"candidate_cost": candidate.mean().item(), "baseline_cost": self.eval_costs.mean().item(),
+                "p_value": p, "updated": float(t < 0 and p < self.args.bl_alpha)}
+        if info["updated"]:
+            self.update(policy)
+        return info
+
+    def state_dict(self):
+        return {"policy": self.policy.state_dict(), "eval_set": self.eval_set, "eval_costs": self.eval_costs,
+                "ema": self.ema}
+
+
+def fail(message: str):
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        env = make_env(args.env)
+        device, amp_dtype = resolve_device(args.device, args.dtype)
+    except ValueError as error:
+        fail(str(error))
+    for name in ("epochs", "train_size", "batch_size", "val_size", "test_size", "eval_batch_size", "bl_eval_size"):
+        if getattr(args, name) < 1:
+            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is invalid: expected an integer >= 1")
+    for name in ("val_size", "test_size"):
+        if getattr(args, name) > 10_000:
+            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is too large: the fixed sets have 10000")
+    args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
+    args.updates_per_batch = 1
+    args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
+    run_name = f"{env.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_path = os.path.join(args.run_dir, run_name)
+    print(f"run {run_name}: {device}, autocast {amp_dtype}, {args.num_batches_per_epoch} batches/epoch, "
+          f"{args.updates_per_batch} gradient update(s)/batch, {args.total_gradient_updates} planned in total")
+    writer = SummaryWriter(run_path)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    generator = torch.Generator(device).manual_seed(args.seed)
+    val_set, test_set = kool_dataset(env, "val", args.val_size), kool_dataset(env, "test", args.test_size)
+
+    policy = AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization).to(device)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=args.lr)
+    # fp16 needs loss scaling against gradient underflow; bf16 and fp32 do not.
+    scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
+    autocast = lambda: torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None)  # noqa: E731
+    baseline = RolloutBaseline(policy, env, args, generator, device, amp_dtype)
+
+    gradient_updates, instances, best_val_cost, best_epoch = 0, 0, math.inf, -1
+    start_time = time.time()
+    for epoch in range(args.epochs):
+        policy.train(not (args.rl4co_eval_mode and epoch > 0))
+        epoch_start, epoch_costs = time.time(), []
+        for batch_idx in range(args.num_batches_per_epoch):
+            batch_size = min(args.batch_size, args.train_size - batch_idx * args.batch_size)
+            instance = generate(env, batch_size, device, generator)
+
+            # ROLLOUT: encode once with gradients, sample without building a graph, then score the
+            # sampled actions with gradients in one parallel pass (cheaper than a graph per step).
+            with autocast():
+                cache = policy.encode(instance)
+                with torch.no_grad():
+                    actions = policy.decode(instance, cache.detach(), "sample").actions  # (B, 1, T)
+                log_likelihood, entropy = policy.score(instance, cache, actions)  # (B, 1), (B, 1, T)
+            cost = tour_cost(env, instance, actions)[:, 0]  # (B,)
+
+            # ADVANTAGE AND UPDATE
+            baseline_cost = baseline(instance, cost, epoch)  # (B,) or scalar
+            loss, advantage = reinforce_loss(cost, baseline_cost, log_likelihood[:, 0])
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
+            grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), args.max_grad_norm)
+            scaler.step(optimizer)  # optimizer.step(), unless fp16 found inf/nan gradients
+            gradient_updates += 1
+            scaler.update()
+            instances += batch_size
+
+            # LOGGING (the .item() calls sync with the GPU once per batch)
+            epoch_costs.append(cost.mean().item())
+            writer.add_scalar("charts/cost", epoch_costs[-1], instances)
+            writer.add_scalar("charts/gradient_updates", gradient_updates, instances)
+            writer.add_scalar("charts/instances", instances, instances)
+            writer.add_scalar("charts/temperature", 1.0, instances)
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], instances)
+            writer.add_scalar("charts/SPS", instances / (time.time() - start_time), instances)
+            writer.add_scalar("losses/policy_loss", loss.item(), instances)
+            writer.add_scalar("losses/grad_norm", grad_norm.item(), instances)
+            writer.add_scalar("losses/advantage_std", advantage.std().item() if batch_size > 1 else 0.0, instances)
+            writer.add_scalar("losses/entropy", entropy.mean().item(), instances)
+
+        # VALIDATION, BASELINE UPDATE, CHECKPOINTS
+        val_cost = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
+        writer.add_scalar("val/cost", val_cost, epoch)
+        writer.add_scalar("val/cost_vs_updates", val_cost, gradient_updates)
+        bl_info = baseline.epoch_callback(policy)
+        for key, value in bl_info.items():
+            writer.add_scalar(f"baseline/{key}", value, epoch)
+        checkpoint = {"model": policy.state_dict(), "args": asdict(args), "epoch": epoch,
+                      "gradient_updates": gradient_updates, "val_cost": val_cost}
+        if val_cost < best_val_cost:
+            best_val_cost, best_epoch = val_cost, epoch
+            save_atomic(checkpoint, os.path.join(run_path, "best.pt"))
+        save_atomic({**checkpoint, "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
+                     "baseline": baseline.state_dict()}, os.path.join(run_path, "last.pt"))
+        print(f"epoch {epoch}: train cost {np.mean(epoch_costs):.4f}, val cost {val_cost:.4f} "
+              f"(best {best_val_cost:.4f} @ {best_epoch}), baseline {'updated' if bl_info['updated'] else 'kept'} "
+              f"(p={bl_info['p_value']:.3g}), {gradient_updates} updates, {time.time() - epoch_start:.1f}s")
+
+    # TEST: reload the best checkpoint from disk and evaluate it on the fixed test set
+    best = torch.load(os.path.join(run_path, "best.pt"), map_location=device, weights_only=True)
+    best_policy = AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization)
+    best_policy.load_state_dict(best["model"])
+    test_cost = evaluate(best_policy.to(device), test_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
+    writer.add_scalar("test/cost", test_cost, best["epoch"])
+    result = {"env": env.name, "algorithm": args.exp_name, "seed": args.seed, "best_epoch": best["epoch"],
+              "best_val_cost": best["val_cost"], "test_cost": test_cost, "gradient_updates": gradient_updates,
+              "instances": instances, "wall_time_s": time.time() - start_time, "args": asdict(args)}
+    with open(os.path.join(run_path, "result.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    print(f"{env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} (best epoch {best['epoch']}, "
+          f"val {best['val_cost']:.4f}), {gradient_updates} gradient updates, {time.time() - start_time:.0f}s -> {run_path}")
+    writer.close()

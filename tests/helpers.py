@@ -1,0 +1,42 @@
+"""Helpers for the subprocess runs of the training scripts."""
+
+import glob
+import json
+import os
+import subprocess
+import sys
+
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# A tiny model and tiny epochs: each run takes seconds on a 2-core CPU.
+TINY = ["--n-layers", "2", "--embed-dim", "32", "--n-heads", "4", "--batch-size", "64",
+        "--train-size", "200", "--epochs", "2", "--val-size", "64", "--test-size", "64", "--eval-batch-size", "64"]
+SHARED_TB_KEYS = {"charts/cost", "charts/gradient_updates", "charts/instances", "charts/temperature",
+                  "charts/learning_rate", "charts/SPS", "losses/policy_loss", "losses/grad_norm",
+                  "losses/advantage_std", "val/cost", "val/cost_vs_updates", "test/cost"}
+RESULT_KEYS = {"env", "algorithm", "seed", "best_epoch", "best_val_cost", "test_cost", "gradient_updates",
+               "instances", "wall_time_s", "args"}
+
+
+def run_script(script, run_dir, *flags, check=True):
+    """Run `python <script> --run-dir run_dir flags...`; return (completed process, run folder or None)."""
+    proc = subprocess.run([sys.executable, os.path.join(ROOT, script), "--run-dir", str(run_dir), *flags],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    if check:
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+    runs = sorted(glob.glob(os.path.join(str(run_dir), "*")))
+    return proc, (runs[-1] if runs else None)
+
+
+def read_run(run_path):
+    """(result.json, {tag: [(step, value), ...]}, best.pt, last.pt) of a finished run."""
+    with open(os.path.join(run_path, "result.json")) as f:
+        result = json.load(f)
+    events = EventAccumulator(run_path)
+    events.Reload()
+    scalars = {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
+    best = torch.load(os.path.join(run_path, "best.pt"), weights_only=True)
+    last = torch.load(os.path.join(run_path, "last.pt"), weights_only=True)
+    return result, scalars, best, last

@@ -1,0 +1,271 @@
+"""In-process tests of common.py: envs, generators, dynamics, costs, validity checks, the AM."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from common import (AttentionModel, check_tours, cvrp_capacity, evaluate, generate, init_state, kool_dataset,
+                    make_env, resolve_device, save_atomic, step_state, tour_cost)
+
+
+def small_policy(env, **kwargs):
+    torch.manual_seed(0)
+    return AttentionModel(env, embed_dim=32, n_layers=2, n_heads=4, ff_hidden=64, **kwargs)
+
+
+def batch(name, size=16, seed=0):
+    env = make_env(name)
+    return env, generate(env, size, "cpu", torch.Generator().manual_seed(seed))
+
+
+# -- envs and generators -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name, problem, num_loc, capacity", [
+    ("tsp10", "tsp", 10, None), ("tsp200", "tsp", 200, None), ("cvrp10", "cvrp", 10, 20.0),
+    ("cvrp20", "cvrp", 20, 30.0), ("cvrp50", "cvrp", 50, 40.0), ("cvrp100", "cvrp", 100, 50.0),
+    ("cvrp200", "cvrp", 200, 80.0), ("CVRP15", "cvrp", 15, 30.0)])
+def test_make_env(name, problem, num_loc, capacity):
+    env = make_env(name)
+    assert (env.problem, env.num_loc, env.capacity) == (problem, num_loc, capacity)
+    assert env.num_nodes == num_loc + (problem == "cvrp")
+
+
+@pytest.mark.parametrize("name", ["tsp", "tsp1", "vrp50", "tsp-5", "tsp50x", "", "cvrp0"])
+def test_make_env_rejects_bad_names(name):
+    with pytest.raises(ValueError, match=r"expected tsp<N> or cvrp<N>"):
+        make_env(name)
+
+
+def test_capacity_rule_for_unlisted_sizes():
+    assert cvrp_capacity(15) == 30.0  # tie between 10 and 20 goes to the larger size
+    assert cvrp_capacity(75) == 50.0 and cvrp_capacity(60) == 40.0 and cvrp_capacity(500) == 80.0
+
+
+def test_generator_ranges_and_seeding():
+    env, inst = batch("cvrp20", 512)
+    locs, demand = inst["locs"], inst["demand"]
+    assert locs.shape == (512, 21, 2) and demand.shape == (512, 21)
+    assert 0 <= locs.min() and locs.max() <= 1
+    assert (demand[:, 0] == 0).all()
+    units = demand[:, 1:] * env.capacity
+    assert torch.allclose(units, units.round()) and units.min() == 1 and units.max() == 9
+    _, again = batch("cvrp20", 512)
+    assert torch.equal(again["locs"], locs)
+    _, other = batch("cvrp20", 512, seed=1)
+    assert not torch.equal(other["locs"], locs)
+
+
+def test_kool_datasets_match_numpy_legacy_draws():
+    env = make_env("tsp20")
+    test = kool_dataset(env, "test", 5)
+    assert test["locs"].shape == (5, 20, 2)
+    assert test["locs"][0, 0, 0].item() == pytest.approx(0.1915194503788923)  # np.random.seed(1234); rand()
+    np.random.seed(4321)
+    expected = np.random.uniform(size=(10_000, 20, 2))[:7]
+    assert torch.equal(kool_dataset(env, "val", 7)["locs"], torch.tensor(expected, dtype=torch.float32))
+
+    env = make_env("cvrp50")
+    np.random.seed(1234)
+    depot = np.random.uniform(size=(10_000, 2))
+    customers = np.random.uniform(size=(10_000, 50, 2))
+    demand = np.random.randint(1, 10, size=(10_000, 50))
+    got = kool_dataset(env, "test", 3)
+    assert torch.equal(got["locs"][:, 0], torch.tensor(depot[:3], dtype=torch.float32))
+    assert torch.equal(got["locs"][:, 1:], torch.tensor(customers[:3], dtype=torch.float32))
+    assert torch.allclose(got["demand"][:, 1:] * 40.0, torch.tensor(demand[:3], dtype=torch.float32))
+    # The first K are a prefix of the full set.
+    assert torch.equal(kool_dataset(env, "test", 10)["locs"][:3], got["locs"])
+    with pytest.raises(ValueError, match="1..10000"):
+        kool_dataset(env, "test", 10_001)
+
+
+# -- dynamics, costs, validity -------------------------------------------------------------------
+
+def random_rollout(env, inst, num_traj=3, seed=0):
+    """Uniformly random feasible actions, with the dynamics alone (no model)."""
+    gen = torch.Generator().manual_seed(seed)
+    state, actions = init_state(env, inst, num_traj), []
+    max_steps = env.num_loc if env.problem == "tsp" else 2 * env.num_loc
+    for _ in range(max_steps):
+        assert state.feasible.any(-1).all(), "every state must leave some node to choose"
+        if env.problem == "cvrp":
+            depot_twice = (state.last == 0) & state.feasible[..., 0] & state.feasible[..., 1:].any(-1)
+            assert not depot_twice.any()
+        scores = torch.rand(state.feasible.shape, generator=gen).masked_fill(~state.feasible, -1)
+        action = scores.argmax(-1)
+        state = step_state(env, inst, state, action)
+        actions.append(action)
+        if state.done.all():
+            break
+    return torch.stack(actions, -1), state
+
+
+@pytest.mark.parametrize("name", ["tsp10", "tsp20", "cvrp10", "cvrp20"])
+def test_random_feasible_rollouts_are_valid(name):
+    env, inst = batch(name, 64)
+    actions, state = random_rollout(env, inst)
+    assert state.done.all()
+    check_tours(env, inst, actions)  # raises if a node is missed or repeated, or capacity is exceeded
+    if env.problem == "cvrp":
+        padded = torch.nn.functional.pad(actions, (0, 5))  # idle at the depot
+        check_tours(env, inst, padded)
+        assert torch.allclose(tour_cost(env, inst, padded), tour_cost(env, inst, actions))
+        # The capacity constraint is active: routes are split.
+        assert ((actions == 0).sum(-1) >= 1).all()
+
+
+def test_tsp_cost_on_a_square():
+    env = make_env("tsp4")
+    inst = {"locs": torch.tensor([[[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]])}
+    actions = torch.tensor([[[0, 1, 2, 3], [0, 2, 1, 3], [2, 3, 0, 1]]])
+    assert torch.allclose(tour_cost(env, inst, actions), torch.tensor([[4.0, 2 + 2 * math.sqrt(2), 4.0]]))
+
+
+def test_cvrp_cost_counts_every_depot_return():
+    env = make_env("cvrp2")  # capacity 20
+    inst = {"locs": torch.tensor([[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]]),
+            "demand": torch.tensor([[0.0, 9.0, 9.0]]) / env.capacity}
+    actions = torch.tensor([[[1, 0, 2, 0], [1, 2, 0, 0], [2, 1, 0, 0]]])
+    assert torch.allclose(tour_cost(env, inst, actions), torch.tensor([[4.0, 2 + math.sqrt(2), 2 + math.sqrt(2)]]))
+    check_tours(env, inst, actions)
+
+
+def test_check_tours_rejects_broken_solutions():
+    env, inst = batch("tsp5", 2)
+    good = torch.tensor([[0, 1, 2, 3, 4], [4, 3, 2, 1, 0]])
+    check_tours(env, inst, good)
+    with pytest.raises(ValueError, match=r"visited more than once \[1\]"):
+        check_tours(env, inst, torch.tensor([[0, 1, 2, 3, 4], [1, 1, 2, 3, 4]]))
+    with pytest.raises(ValueError, match="0..4"):
+        check_tours(env, inst, torch.tensor([[0, 1, 2, 3, 5], [0, 1, 2, 3, 4]]))
+
+    env = make_env("cvrp3")  # capacity 20
+    inst = {"locs": torch.rand(1, 4, 2), "demand": torch.tensor([[0.0, 9.0, 9.0, 5.0]]) / env.capacity}
+    check_tours(env, inst, torch.tensor([[1, 2, 0, 3]]))
+    with pytest.raises(ValueError, match=r"missed \[3\]"):
+        check_tours(env, inst, torch.tensor([[1, 2, 0, 0]]))
+    with pytest.raises(ValueError, match="23 units, more than the capacity 20"):
+        check_tours(env, inst, torch.tensor([[1, 2, 3, 0]]))
+
+
+def test_capacity_mask_and_refill():
+    env = make_env("cvrp3")  # capacity 20
+    inst = {"locs": torch.rand(1, 4, 2), "demand": torch.tensor([[0.0, 9.0, 9.0, 5.0]]) / env.capacity}
+    state = init_state(env, inst, 1)
+    assert state.feasible.tolist() == [[[False, True, True, True]]]  # no depot at the start
+    state = step_state(env, inst, step_state(env, inst, state, torch.tensor([[1]])), torch.tensor([[2]]))
+    assert state.feasible.tolist() == [[[True, False, False, False]]]  # 18 used: customer 3 (5) does not fit
+    state = step_state(env, inst, state, torch.tensor([[0]]))
+    assert state.used.item() == 0 and state.feasible.tolist() == [[[False, False, False, True]]]
+    state = step_state(env, inst, state, torch.tensor([[3]]))
+    assert not state.done.any() and state.feasible.tolist() == [[[True, False, False, False]]]
+    state = step_state(env, inst, state, torch.tensor([[0]]))
+    assert state.done.all() and state.feasible.tolist() == [[[True, False, False, False]]]
+
+
+# -- the Attention Model ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["tsp10", "cvrp10"])
+@pytest.mark.parametrize("num_traj, multistart, temperature", [(1, False, 1.0), (4, False, 2.0), (5, True, 1.0)])
+@pytest.mark.parametrize("normalization", ["batch", "instance"])
+def test_scored_log_likelihood_equals_sampled(name, num_traj, multistart, temperature, normalization):
+    env, inst = batch(name, 8)
+    policy = small_policy(env, normalization=normalization)
+    torch.manual_seed(1)
+    cache = policy.encode(inst)
+    with torch.no_grad():
+        out = policy.decode(inst, cache.detach(), "sample", num_traj, multistart, temperature)
+    check_tours(env, inst, out.actions)
+    log_likelihood, entropy = policy.score(inst, cache, out.actions, multistart, temperature)
+    assert log_likelihood.shape == (8, num_traj) and log_likelihood.requires_grad
+    assert torch.allclose(log_likelihood, out.log_likelihood, atol=1e-4)
+    assert torch.allclose(entropy, out.entropy, atol=1e-4)
+    assert (out.log_likelihood < 0).all() and (entropy >= -1e-6).all()
+    # forward(actions=...) is the same scorer behind the one-call API
+    again = policy(inst, actions=out.actions, multistart=multistart, temperature=temperature)
+    assert torch.allclose(again.log_likelihood, out.log_likelihood, atol=1e-4)
+
+
+def test_finished_cvrp_trajectories_idle_at_the_depot_with_log_prob_zero():
+    env, inst = batch("cvrp10", 16)
+    policy = small_policy(env)
+    with torch.no_grad():
+        out = policy(inst, "sample", num_traj=4)
+    actions = torch.nn.functional.pad(out.actions, (0, 3))  # three extra idle steps
+    log_likelihood, entropy = policy.score(inst, policy.encode(inst), actions)
+    assert torch.allclose(log_likelihood, out.log_likelihood, atol=1e-4)
+    assert (entropy[..., -3:] == 0).all()
+
+
+@pytest.mark.parametrize("name, offset", [("tsp10", 0), ("cvrp10", 1)])
+def test_multistart_starts_at_distinct_forced_nodes(name, offset):
+    env, inst = batch(name, 4)
+    policy = small_policy(env)
+    with torch.no_grad():
+        out = policy(inst, "greedy", num_traj=env.num_loc, multistart=True)
+    assert out.actions.shape[1] == env.num_loc
+    assert torch.equal(out.actions[:, :, 0], torch.arange(env.num_loc).expand(4, -1) + offset)
+    check_tours(env, inst, out.actions)
+    with pytest.raises(ValueError, match="start nodes"):
+        policy(inst, "greedy", num_traj=env.num_loc + 1, multistart=True)
+
+
+def test_greedy_is_argmax_and_deterministic():
+    env, inst = batch("tsp10", 8)
+    policy = small_policy(env).eval()
+    with torch.no_grad():
+        one, two = policy(inst, "greedy"), policy(inst, "greedy")
+        cold = policy(inst, "sample", num_traj=3, temperature=1e-4)
+    assert torch.equal(one.actions, two.actions)
+    # Sampling at a temperature near 0 is the argmax at every step.
+    assert torch.equal(cold.actions, one.actions.expand_as(cold.actions))
+
+
+def test_evaluate_is_deterministic_restores_mode_and_checks_tours():
+    env = make_env("cvrp10")
+    data = kool_dataset(env, "val", 50)
+    policy = small_policy(env).train()
+    first = evaluate(policy, data, batch_size=16)
+    assert policy.training
+    policy.eval()
+    assert torch.equal(evaluate(policy, data, batch_size=50), first)
+    assert not policy.training
+    assert first.shape == (50,) and (first > 0).all()
+    best_of_starts = evaluate(policy, data, batch_size=16, num_starts=4)
+    with torch.no_grad():
+        starts = policy(data, "greedy", num_traj=4, multistart=True).actions  # (50, 4, T)
+    assert torch.allclose(best_of_starts, tour_cost(env, data, starts).min(1).values)
+
+
+def test_evaluate_refuses_an_invalid_policy_output():
+    env = make_env("tsp10")
+    policy = small_policy(env)
+
+    class Broken(torch.nn.Module):  # a policy that repeats node 0
+        env = policy.env
+
+        def forward(self, inst, *args, **kwargs):
+            out = policy(inst, "greedy")
+            return out._replace(actions=torch.zeros_like(out.actions))
+
+    broken = Broken()
+    broken.dummy = torch.nn.Parameter(torch.zeros(1))
+    with pytest.raises(ValueError, match="invalid solution"):
+        evaluate(broken, kool_dataset(env, "val", 4))
+
+
+def test_resolve_device_and_atomic_save(tmp_path):
+    assert resolve_device("cpu", "auto") == (torch.device("cpu"), None)
+    with pytest.raises(ValueError, match="needs CUDA"):
+        resolve_device("cpu", "fp16")
+    with pytest.raises(ValueError, match="unknown device"):
+        resolve_device("tpu", "auto")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CUDA is not available"):
+            resolve_device("cuda", "auto")
+    path = str(tmp_path / "x.pt")
+    save_atomic({"a": 1}, path)
+    save_atomic({"a": 2}, path)
+    assert torch.load(path)["a"] == 2 and not (tmp_path / "x.pt.tmp").exists()
