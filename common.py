@@ -281,41 +281,57 @@ class Decoded(NamedTuple):
     entropy: torch.Tensor  # (B, M, T) float32, entropy of each step's distribution
 
 
-class AttentionModel(nn.Module):
-    """Kool et al.'s AM: n_layers of MHA + FF encoder, glimpse decoder with tanh clipping."""
+class Encoder(nn.Module):
+    """Problem-specific initial embeddings, then n_layers of MHA + FF: instance -> (B, nodes, D)."""
 
     def __init__(self, env: Env, embed_dim: int = 128, n_layers: int = 6, n_heads: int = 8,
-                 ff_hidden: int = 512, normalization: str = "batch", tanh_clipping: float = 10.0):
+                 ff_hidden: int = 512, normalization: str = "batch"):
         super().__init__()
         if embed_dim % n_heads != 0:
             raise ValueError(f"embed_dim {embed_dim} must be divisible by n_heads {n_heads}")
-        self.env, self.n_heads, self.tanh_clipping = env, n_heads, tanh_clipping
+        self.problem = env.problem
         if env.problem == "tsp":
             self.init_embed = nn.Linear(2, embed_dim)
-            # Stands in for (first, last) node embeddings at the first step.
-            self.placeholder = nn.Parameter(torch.empty(2 * embed_dim).uniform_(-1, 1))
-            context_dim = 2 * embed_dim  # first and last node
         else:
             self.depot_embed = nn.Linear(2, embed_dim)
             self.init_embed = nn.Linear(3, embed_dim)  # x, y, demand / capacity
-            context_dim = embed_dim + 1  # last node and remaining capacity
         self.layers = nn.ModuleList(
             [EncoderLayer(embed_dim, n_heads, ff_hidden, normalization) for _ in range(n_layers)])
-        self.project_nodes = nn.Linear(embed_dim, 3 * embed_dim, bias=False)
-        self.project_graph = nn.Linear(embed_dim, embed_dim, bias=False)
-        self.project_step = nn.Linear(context_dim, embed_dim, bias=False)
-        self.project_out = nn.Linear(embed_dim, embed_dim, bias=False)
 
-    # -- encoder ------------------------------------------------------------------------------
-    def encode(self, instance: dict) -> Cache:
+    def forward(self, instance: dict) -> torch.Tensor:
         locs = instance["locs"]
-        if self.env.problem == "tsp":
+        if self.problem == "tsp":
             x = self.init_embed(locs)  # (B, n, D)
         else:
             customers = torch.cat([locs[:, 1:], instance["demand"][:, 1:, None]], dim=-1)  # (B, n, 3)
             x = torch.cat([self.depot_embed(locs[:, :1]), self.init_embed(customers)], dim=1)  # (B, n+1, D)
         for layer in self.layers:
             x = layer(x)
+        return x
+
+
+class AttentionModel(nn.Module):
+    """Kool et al.'s AM: the encoder, then a glimpse decoder with tanh clipping."""
+
+    def __init__(self, env: Env, embed_dim: int = 128, n_layers: int = 6, n_heads: int = 8,
+                 ff_hidden: int = 512, normalization: str = "batch", tanh_clipping: float = 10.0):
+        super().__init__()
+        self.env, self.n_heads, self.tanh_clipping = env, n_heads, tanh_clipping
+        self.encoder = Encoder(env, embed_dim, n_layers, n_heads, ff_hidden, normalization)
+        if env.problem == "tsp":
+            # Stands in for (first, last) node embeddings at the first step.
+            self.placeholder = nn.Parameter(torch.empty(2 * embed_dim).uniform_(-1, 1))
+            context_dim = 2 * embed_dim  # first and last node
+        else:
+            context_dim = embed_dim + 1  # last node and remaining capacity
+        self.project_nodes = nn.Linear(embed_dim, 3 * embed_dim, bias=False)
+        self.project_graph = nn.Linear(embed_dim, embed_dim, bias=False)
+        self.project_step = nn.Linear(context_dim, embed_dim, bias=False)
+        self.project_out = nn.Linear(embed_dim, embed_dim, bias=False)
+
+    def encode(self, instance: dict) -> Cache:
+        """Run the encoder and precompute the decoder's keys, values and fixed context."""
+        x = self.encoder(instance)  # (B, n, D)
         batch, n, dim = x.shape
         glimpse_key, glimpse_val, logit_key = self.project_nodes(x).chunk(3, dim=-1)  # 3 x (B, n, D)
         split_heads = lambda t: t.view(batch, n, self.n_heads, -1).transpose(1, 2)  # noqa: E731 (B, H, n, D/H)

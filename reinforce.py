@@ -185,12 +185,14 @@ if __name__ == "__main__":
         device, amp_dtype = resolve_device(args.device, args.dtype)
     except ValueError as error:
         fail(str(error))
-    for name in ("epochs", "train_size", "batch_size", "val_size", "test_size", "eval_batch_size", "bl_eval_size"):
+    for name in ("epochs", "train_size", "batch_size", "val_size", "test_size", "eval_batch_size"):
         if getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')} {getattr(args, name)} is invalid: expected an integer >= 1")
     for name in ("val_size", "test_size"):
         if getattr(args, name) > 10_000:
             fail(f"--{name.replace('_', '-')} {getattr(args, name)} is too large: the fixed sets have 10000")
+    if args.bl_eval_size < 1:
+        fail(f"--bl-eval-size {args.bl_eval_size} is invalid: expected an integer >= 1")
     args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
     args.updates_per_batch = 1
     args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch

@@ -1,0 +1,295 @@
+"""GRPO: Group Relative Policy Optimization (Shao et al. 2024, DeepSeekMath) for routing, as in
+"Baseline-Free Policy Optimization for Neural Combinatorial Optimization" (Sec. 3.3).
+
+For each instance, G = `group_size` trajectories are sampled at temperature T (no forced starts);
+their rewards R = -C are normalized within the group, A = (R - mean_G) / max(std_G, eps) (Eq. 1),
+over the full batch before minibatching. The policy is then updated with PPO-clip on the
+trajectory-level ratio exp(logp_new(tau) - logp_old(tau)) (Eq. 2) for K = `update_epochs` inner
+epochs over minibatches of whole groups (a `minibatch_fraction` of the instances with all their G
+trajectories), so the encoder runs once per instance per update: K / fraction = 8 gradient
+updates per batch by default. T falls linearly from 2.0 to 1.0 over the first 30% of the epochs;
+old and new log-probs are both taken at the temperature the trajectories were sampled at.
+
+Batch norm and the ratio: in train mode, batch-norm statistics depend on which instances share a
+forward pass. The minibatches are therefore composed once per batch, and the old log-likelihoods
+are scored minibatch by minibatch, before any update, with the composition the updates use; so the
+ratio is exactly 1 at each minibatch's first update (not so if they came from the full-batch
+rollout, as in RL4CO). No critic, no frozen policy.
+
+Usage:
+    python grpo.py --env tsp100 --seed 42
+    python grpo.py --env tsp20 --epochs 3 --train-size 20000 --val-size 1000 --test-size 1000
+    tensorboard --logdir runs
+"""
+
+import json
+import math
+import os
+import random
+import sys
+import time
+from collections import defaultdict
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+from common import (AttentionModel, evaluate, generate, index_instances, kool_dataset, make_env, resolve_device, save_atomic,
+                    tour_cost)
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment (the algorithm), part of the run name"""
+    env: str = "tsp50"
+    """the problem: tsp<N> or cvrp<N> (N customers), e.g. tsp50, tsp100, cvrp50, cvrp100"""
+    seed: int = 42
+    """seed of python, numpy, torch and the training-instance generator"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    device: str = "auto"
+    """auto (cuda if available, else cpu), cpu, cuda or cuda:<index>"""
+    dtype: Literal["auto", "fp32", "fp16", "bf16"] = "auto"
+    """autocast precision: auto = fp16 on CUDA (with a GradScaler), fp32 on the CPU"""
+    epochs: int = 100
+    """number of training epochs"""
+    train_size: int = 100_000
+    """fresh training instances per epoch (the last batch may be smaller)"""
+    batch_size: int = 256
+    """training instances per batch"""
+    lr: float = 1e-4
+    """Adam learning rate"""
+    max_grad_norm: float = 1.0
+    """gradient norm clipping threshold"""
+    n_layers: int = 6
+    """encoder layers of the Attention Model"""
+    n_heads: int = 8
+    """attention heads"""
+    embed_dim: int = 128
+    """embedding dimension"""
+    normalization: Literal["batch", "instance"] = "batch"
+    """normalization in the encoder layers"""
+    val_size: int = 10_000
+    """validation instances: the first K of Kool et al.'s fixed set (seed 4321)"""
+    test_size: int = 10_000
+    """test instances: the first K of Kool et al.'s fixed set (seed 1234)"""
+    eval_batch_size: int = 1024
+    """batch size of greedy evaluation"""
+    run_dir: str = "runs"
+    """folder that receives runs/<run_name>/ with TensorBoard logs, checkpoints and result.json"""
+
+    # Algorithm specific arguments
+    group_size: int = 4
+    """G: trajectories sampled per instance (>= 2)"""
+    update_epochs: int = 2
+    """K: inner epochs over the stored trajectories of each batch"""
+    minibatch_fraction: float = 0.25
+    """fraction of the batch's instances (with all their G trajectories) in one minibatch"""
+    clip_coef: float = 0.2
+    """PPO-clip epsilon of the trajectory-level ratio"""
+    adv_eps: float = 1e-4
+    """floor of the group std in the advantage; equal tours summed in another order differ by ~1e-6"""
+    temp_init: float = 2.0
+    """sampling temperature at epoch 0"""
+    temp_final: float = 1.0
+    """sampling temperature after the annealing"""
+    temp_anneal_fraction: float = 0.3
+    """fraction of the epochs over which the temperature falls linearly from temp_init to temp_final"""
+
+    # to be filled in runtime
+    num_minibatches: int = 0
+    """minibatches per inner epoch (computed: 1 / minibatch_fraction)"""
+    num_batches_per_epoch: int = 0
+    """batches per epoch (computed)"""
+    updates_per_batch: int = 0
+    """gradient updates per batch (computed)"""
+    total_gradient_updates: int = 0
+    """planned gradient updates of the whole run (computed)"""
+
+
+def grpo_advantage(cost: torch.Tensor, eps: float) -> torch.Tensor:
+    """Group-relative advantage, Eq. 1: A_g = (R_g - mean_G(R)) / max(std_G(R), eps), R = -C.
+
+    cost: (B, G). std is the sample std (Bessel-corrected, torch's default, as in TRL's GRPO). A
+    group of equal costs gets zero advantages (0 / eps); the cheapest tours get positive ones.
+    """
+    reward = -cost  # (B, G), higher is better
+    mean = reward.mean(dim=1, keepdim=True)  # (B, 1)
+    std = reward.std(dim=1, keepdim=True)  # (B, 1)
+    return (reward - mean) / std.clamp(min=eps)
+
+
+def grpo_loss(log_likelihood, old_log_likelihood, advantage, clip_coef: float):
+    """PPO-clip on trajectory-level ratios, Eq. 2: -mean(min(r A, clip(r, 1 -+ eps) A)).
+
+    All inputs (b, G); r = exp(logp_new(tau) - logp_old(tau)). Returns (loss, approx_kl, clipfrac).
+    """
+    log_ratio = log_likelihood - old_log_likelihood  # (b, G)
+    ratio = log_ratio.exp()
+    surrogate = torch.min(ratio * advantage, ratio.clamp(1.0 - clip_coef, 1.0 + clip_coef) * advantage)
+    with torch.no_grad():
+        approx_kl = ((ratio - 1.0) - log_ratio).mean()  # the low-variance estimator (Schulman)
+        clipfrac = ((ratio - 1.0).abs() > clip_coef).float().mean()
+    return -surrogate.mean(), approx_kl, clipfrac
+
+
+def temperature_at(epoch: int, epochs: int, temp_init: float, temp_final: float, anneal_fraction: float) -> float:
+    """Linear from temp_init at epoch 0 to temp_final at epoch anneal_fraction * epochs, then flat."""
+    anneal_epochs = anneal_fraction * epochs
+    if anneal_epochs <= 0:
+        return temp_final
+    return temp_init + (temp_final - temp_init) * min(1.0, epoch / anneal_epochs)
+
+
+def fail(message: str):
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        env = make_env(args.env)
+        device, amp_dtype = resolve_device(args.device, args.dtype)
+    except ValueError as error:
+        fail(str(error))
+    for name in ("epochs", "train_size", "batch_size", "val_size", "test_size", "eval_batch_size"):
+        if getattr(args, name) < 1:
+            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is invalid: expected an integer >= 1")
+    for name in ("val_size", "test_size"):
+        if getattr(args, name) > 10_000:
+            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is too large: the fixed sets have 10000")
+    if args.group_size < 2:
+        fail(f"--group-size {args.group_size} is invalid: a group needs >= 2 trajectories for its std")
+    if args.update_epochs < 1:
+        fail(f"--update-epochs {args.update_epochs} is invalid: expected an integer >= 1")
+    for name in ("clip_coef", "adv_eps", "temp_init", "temp_final"):
+        if not getattr(args, name) > 0:
+            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is invalid: expected a number > 0")
+    if not 0 <= args.temp_anneal_fraction <= 1:
+        fail(f"--temp-anneal-fraction {args.temp_anneal_fraction} is invalid: expected a number in [0, 1]")
+    args.num_minibatches = round(1 / args.minibatch_fraction) if 0 < args.minibatch_fraction <= 1 else 0
+    last_batch = args.train_size % args.batch_size
+    if (not 0 < args.minibatch_fraction <= 1 or abs(args.num_minibatches * args.minibatch_fraction - 1) > 1e-9
+            or args.batch_size % args.num_minibatches or 0 < last_batch < args.num_minibatches):
+        fail(f"--minibatch-fraction {args.minibatch_fraction} is invalid with --batch-size {args.batch_size}: "
+             "expected 1/k for an integer k that divides the batch size (e.g. 1, 0.5, 0.25)"
+             + (f", and a last batch (here {last_batch}) of at least k instances" if last_batch else ""))
+    args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
+    args.updates_per_batch = args.update_epochs * args.num_minibatches
+    args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
+    run_name = f"{env.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_path = os.path.join(args.run_dir, run_name)
+    print(f"run {run_name}: {device}, autocast {amp_dtype}, {args.num_batches_per_epoch} batches/epoch, "
+          f"{args.updates_per_batch} gradient update(s)/batch, {args.total_gradient_updates} planned in total")
+    writer = SummaryWriter(run_path)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    generator = torch.Generator(device).manual_seed(args.seed)
+    val_set, test_set = kool_dataset(env, "val", args.val_size), kool_dataset(env, "test", args.test_size)
+
+    policy = AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization).to(device)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=args.lr)
+    # fp16 needs loss scaling against gradient underflow; bf16 and fp32 do not.
+    scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
+    autocast = lambda: torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None)  # noqa: E731
+
+    gradient_updates, instances, best_val_cost, best_epoch = 0, 0, math.inf, -1
+    start_time = time.time()
+    for epoch in range(args.epochs):
+        policy.train()
+        temperature = temperature_at(epoch, args.epochs, args.temp_init, args.temp_final, args.temp_anneal_fraction)
+        epoch_start, epoch_costs = time.time(), []
+        for batch_idx in range(args.num_batches_per_epoch):
+            batch_size = min(args.batch_size, args.train_size - batch_idx * args.batch_size)
+            instance = generate(env, batch_size, device, generator)
+
+            # ROLLOUT: G samples per instance at temperature T, without gradients. The G trajectories
+            # of an instance query one copy of its cached keys.
+            with torch.no_grad(), autocast():
+                actions = policy(instance, "sample", args.group_size, temperature=temperature).actions  # (B, G, T)
+            cost = tour_cost(env, instance, actions)  # (B, G)
+
+            # ADVANTAGES over the full batch, before minibatching
+            advantage = grpo_advantage(cost, args.adv_eps)  # (B, G)
+
+            # OLD LOG-LIKELIHOODS: score each minibatch (whole groups) before any update, with the
+            # composition its updates will use, so batch-norm statistics match (ratio exactly 1).
+            minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)
+            old_log_likelihood = torch.empty_like(cost)  # (B, G)
+            with torch.no_grad(), autocast():
+                for mb in minibatches:
+                    old_log_likelihood[mb] = policy(index_instances(instance, mb), actions=actions[mb],
+                                                    temperature=temperature).log_likelihood  # (b, G)
+
+            # UPDATE: K inner epochs over the same minibatches, in a fresh order each time
+            stats = defaultdict(list)
+            for update_epoch in range(args.update_epochs):
+                for j in torch.randperm(args.num_minibatches).tolist():
+                    mb = minibatches[j]
+                    with autocast():
+                        out = policy(index_instances(instance, mb), actions=actions[mb], temperature=temperature)
+                    loss, approx_kl, clipfrac = grpo_loss(out.log_likelihood, old_log_likelihood[mb], advantage[mb],
+                                                          args.clip_coef)
+                    optimizer.zero_grad(set_to_none=True)
+                    scaler.scale(loss).backward()
+                    scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
+                    grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), args.max_grad_norm)
+                    scaler.step(optimizer)  # optimizer.step(), unless fp16 found inf/nan gradients
+                    gradient_updates += 1
+                    scaler.update()
+                    for key, scalar in [("policy_loss", loss), ("grad_norm", grad_norm), ("approx_kl", approx_kl),
+                                       ("clipfrac", clipfrac), ("entropy", out.entropy.mean())]:
+                        stats[key].append(scalar.detach())
+            instances += batch_size
+
+            # LOGGING (the .item() calls sync with the GPU once per batch)
+            epoch_costs.append(cost.mean().item())
+            writer.add_scalar("charts/cost", epoch_costs[-1], instances)
+            writer.add_scalar("charts/gradient_updates", gradient_updates, instances)
+            writer.add_scalar("charts/instances", instances, instances)
+            writer.add_scalar("charts/temperature", temperature, instances)
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], instances)
+            writer.add_scalar("charts/SPS", instances / (time.time() - start_time), instances)
+            for key, values in stats.items():  # the mean over all minibatches of the batch
+                writer.add_scalar(f"losses/{key}", torch.stack(values).float().mean().item(), instances)
+            writer.add_scalar("losses/advantage_std", advantage.std().item(), instances)
+
+        # VALIDATION, CHECKPOINTS
+        val_cost = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
+        writer.add_scalar("val/cost", val_cost, epoch)
+        writer.add_scalar("val/cost_vs_updates", val_cost, gradient_updates)
+        checkpoint = {"model": policy.state_dict(), "args": asdict(args), "epoch": epoch,
+                      "gradient_updates": gradient_updates, "val_cost": val_cost}
+        if val_cost < best_val_cost:
+            best_val_cost, best_epoch = val_cost, epoch
+            save_atomic(checkpoint, os.path.join(run_path, "best.pt"))
+        save_atomic({**checkpoint, "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict()},
+                    os.path.join(run_path, "last.pt"))
+        print(f"epoch {epoch}: train cost {np.mean(epoch_costs):.4f}, val cost {val_cost:.4f} "
+              f"(best {best_val_cost:.4f} @ {best_epoch}), temperature {temperature:.2f}, "
+              f"{gradient_updates} updates, {time.time() - epoch_start:.1f}s")
+
+    # TEST: reload the best checkpoint from disk and evaluate it on the fixed test set
+    best = torch.load(os.path.join(run_path, "best.pt"), map_location=device, weights_only=True)
+    best_policy = AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization)
+    best_policy.load_state_dict(best["model"])
+    test_cost = evaluate(best_policy.to(device), test_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
+    writer.add_scalar("test/cost", test_cost, best["epoch"])
+    result = {"env": env.name, "algorithm": args.exp_name, "seed": args.seed, "best_epoch": best["epoch"],
+              "best_val_cost": best["val_cost"], "test_cost": test_cost, "gradient_updates": gradient_updates,
+              "instances": instances, "wall_time_s": time.time() - start_time, "args": asdict(args)}
+    with open(os.path.join(run_path, "result.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    print(f"{env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} (best epoch {best['epoch']}, "
+          f"val {best['val_cost']:.4f}), {gradient_updates} gradient updates, {time.time() - start_time:.0f}s -> {run_path}")
+    writer.close()

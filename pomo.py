@@ -1,0 +1,221 @@
+"""POMO: Policy Optimization with Multiple Optima (Kwon et al., NeurIPS 2020), as RL4CO runs it in
+"Baseline-Free Policy Optimization for Neural Combinatorial Optimization".
+
+Each instance is decoded G = `num_starts` times, trajectory g forced to start at its own node (for
+CVRP a customer, never the depot); the shared baseline is the mean cost of the instance's G
+trajectories, so advantage = mean_G(C) - C(tau). One gradient update per batch, temperature 1.
+`--num-starts N` (all nodes) is the original POMO. Validation and test report the greedy cost of
+the best of the G starts (val/cost, test_cost) and the single-start greedy cost beside it
+(val/cost_single, test_cost_single), comparable with the other four algorithms.
+
+Usage:
+    python pomo.py --env tsp100 --seed 42
+    python pomo.py --env tsp20 --epochs 3 --train-size 20000 --val-size 1000 --test-size 1000
+    tensorboard --logdir runs
+"""
+
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+from common import AttentionModel, evaluate, generate, kool_dataset, make_env, resolve_device, save_atomic, tour_cost
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment (the algorithm), part of the run name"""
+    env: str = "tsp50"
+    """the problem: tsp<N> or cvrp<N> (N customers), e.g. tsp50, tsp100, cvrp50, cvrp100"""
+    seed: int = 42
+    """seed of python, numpy, torch and the training-instance generator"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    device: str = "auto"
+    """auto (cuda if available, else cpu), cpu, cuda or cuda:<index>"""
+    dtype: Literal["auto", "fp32", "fp16", "bf16"] = "auto"
+    """autocast precision: auto = fp16 on CUDA (with a GradScaler), fp32 on the CPU"""
+    epochs: int = 100
+    """number of training epochs"""
+    train_size: int = 100_000
+    """fresh training instances per epoch (the last batch may be smaller)"""
+    batch_size: int = 256
+    """training instances per batch"""
+    lr: float = 1e-4
+    """Adam learning rate"""
+    max_grad_norm: float = 1.0
+    """gradient norm clipping threshold"""
+    n_layers: int = 6
+    """encoder layers of the Attention Model"""
+    n_heads: int = 8
+    """attention heads"""
+    embed_dim: int = 128
+    """embedding dimension"""
+    normalization: Literal["batch", "instance"] = "batch"
+    """normalization in the encoder layers"""
+    val_size: int = 10_000
+    """validation instances: the first K of Kool et al.'s fixed set (seed 4321)"""
+    test_size: int = 10_000
+    """test instances: the first K of Kool et al.'s fixed set (seed 1234)"""
+    eval_batch_size: int = 1024
+    """batch size of greedy evaluation"""
+    run_dir: str = "runs"
+    """folder that receives runs/<run_name>/ with TensorBoard logs, checkpoints and result.json"""
+
+    # Algorithm specific arguments
+    num_starts: int = 4
+    """G: forced start nodes (trajectories) per instance, 2..N; N is the original POMO"""
+
+    # to be filled in runtime
+    num_batches_per_epoch: int = 0
+    """batches per epoch (computed)"""
+    updates_per_batch: int = 0
+    """gradient updates per batch (computed)"""
+    total_gradient_updates: int = 0
+    """planned gradient updates of the whole run (computed)"""
+
+
+def pomo_loss(cost: torch.Tensor, log_likelihood: torch.Tensor):
+    """POMO's shared-baseline policy gradient (Kwon et al. 2020, Eq. 4; Sec. 3.2 of the paper).
+
+    cost, log_likelihood: (B, G), one column per forced start. The baseline is the instance's mean
+    cost over its G starts, advantage = mean_G(C) - C(tau) (= R(tau) - mean_G(R) with R = -C):
+    zero mean per instance, positive for the starts that did better than their siblings.
+    Returns (loss, advantage); the advantage carries no gradient.
+    """
+    advantage = (cost.mean(dim=1, keepdim=True) - cost).detach()  # (B, G)
+    return -(advantage * log_likelihood).mean(), advantage
+
+
+def fail(message: str):
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        env = make_env(args.env)
+        device, amp_dtype = resolve_device(args.device, args.dtype)
+    except ValueError as error:
+        fail(str(error))
+    for name in ("epochs", "train_size", "batch_size", "val_size", "test_size", "eval_batch_size"):
+        if getattr(args, name) < 1:
+            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is invalid: expected an integer >= 1")
+    for name in ("val_size", "test_size"):
+        if getattr(args, name) > 10_000:
+            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is too large: the fixed sets have 10000")
+    if not 2 <= args.num_starts <= env.num_loc:
+        fail(f"--num-starts {args.num_starts} is invalid for {env.name}: expected 2..{env.num_loc} "
+             f"(distinct start {'customers' if env.problem == 'cvrp' else 'nodes'})")
+    args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
+    args.updates_per_batch = 1
+    args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
+    run_name = f"{env.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_path = os.path.join(args.run_dir, run_name)
+    print(f"run {run_name}: {device}, autocast {amp_dtype}, {args.num_batches_per_epoch} batches/epoch, "
+          f"{args.updates_per_batch} gradient update(s)/batch, {args.total_gradient_updates} planned in total")
+    writer = SummaryWriter(run_path)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    generator = torch.Generator(device).manual_seed(args.seed)
+    val_set, test_set = kool_dataset(env, "val", args.val_size), kool_dataset(env, "test", args.test_size)
+
+    policy = AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization).to(device)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=args.lr)
+    # fp16 needs loss scaling against gradient underflow; bf16 and fp32 do not.
+    scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
+    autocast = lambda: torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None)  # noqa: E731
+
+    gradient_updates, instances, best_val_cost, best_epoch = 0, 0, math.inf, -1
+    start_time = time.time()
+    for epoch in range(args.epochs):
+        policy.train()
+        epoch_start, epoch_costs = time.time(), []
+        for batch_idx in range(args.num_batches_per_epoch):
+            batch_size = min(args.batch_size, args.train_size - batch_idx * args.batch_size)
+            instance = generate(env, batch_size, device, generator)
+
+            # ROLLOUT: encode once with gradients, sample without building a graph, then score the
+            # sampled actions with gradients in one parallel pass (cheaper than a graph per step).
+            # The G starts of an instance query one copy of its cached keys.
+            with autocast():
+                cache = policy.encode(instance)
+                with torch.no_grad():
+                    actions = policy.decode(instance, cache.detach(), "sample", args.num_starts, multistart=True).actions  # (B, G, T)
+                log_likelihood, entropy = policy.score(instance, cache, actions, multistart=True)  # (B, G), (B, G, T)
+            cost = tour_cost(env, instance, actions)  # (B, G)
+
+            # ADVANTAGE AND UPDATE
+            loss, advantage = pomo_loss(cost, log_likelihood)
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
+            grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), args.max_grad_norm)
+            scaler.step(optimizer)  # optimizer.step(), unless fp16 found inf/nan gradients
+            gradient_updates += 1
+            scaler.update()
+            instances += batch_size
+
+            # LOGGING (the .item() calls sync with the GPU once per batch)
+            epoch_costs.append(cost.mean().item())
+            writer.add_scalar("charts/cost", epoch_costs[-1], instances)
+            writer.add_scalar("charts/gradient_updates", gradient_updates, instances)
+            writer.add_scalar("charts/instances", instances, instances)
+            writer.add_scalar("charts/temperature", 1.0, instances)
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], instances)
+            writer.add_scalar("charts/SPS", instances / (time.time() - start_time), instances)
+            writer.add_scalar("losses/policy_loss", loss.item(), instances)
+            writer.add_scalar("losses/grad_norm", grad_norm.item(), instances)
+            writer.add_scalar("losses/advantage_std", advantage.std().item(), instances)
+            writer.add_scalar("losses/entropy", entropy.mean().item(), instances)
+
+        # VALIDATION (best of the G starts; single-start greedy beside it), CHECKPOINTS
+        val_cost = evaluate(policy, val_set, args.eval_batch_size, num_starts=args.num_starts, amp_dtype=amp_dtype).mean().item()
+        val_cost_single = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
+        writer.add_scalar("val/cost", val_cost, epoch)
+        writer.add_scalar("val/cost_vs_updates", val_cost, gradient_updates)
+        writer.add_scalar("val/cost_single", val_cost_single, epoch)
+        checkpoint = {"model": policy.state_dict(), "args": asdict(args), "epoch": epoch,
+                      "gradient_updates": gradient_updates, "val_cost": val_cost}
+        if val_cost < best_val_cost:
+            best_val_cost, best_epoch = val_cost, epoch
+            save_atomic(checkpoint, os.path.join(run_path, "best.pt"))
+        save_atomic({**checkpoint, "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict()},
+                    os.path.join(run_path, "last.pt"))
+        print(f"epoch {epoch}: train cost {np.mean(epoch_costs):.4f}, val cost {val_cost:.4f} "
+              f"(best {best_val_cost:.4f} @ {best_epoch}), single-start {val_cost_single:.4f}, "
+              f"{gradient_updates} updates, {time.time() - epoch_start:.1f}s")
+
+    # TEST: reload the best checkpoint from disk and evaluate it on the fixed test set
+    best = torch.load(os.path.join(run_path, "best.pt"), map_location=device, weights_only=True)
+    best_policy = AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization)
+    best_policy.load_state_dict(best["model"])
+    best_policy.to(device)
+    test_cost = evaluate(best_policy, test_set, args.eval_batch_size, num_starts=args.num_starts, amp_dtype=amp_dtype).mean().item()
+    test_cost_single = evaluate(best_policy, test_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
+    writer.add_scalar("test/cost", test_cost, best["epoch"])
+    writer.add_scalar("test/cost_single", test_cost_single, best["epoch"])
+    result = {"env": env.name, "algorithm": args.exp_name, "seed": args.seed, "best_epoch": best["epoch"],
+              "best_val_cost": best["val_cost"], "test_cost": test_cost, "test_cost_single": test_cost_single, "gradient_updates": gradient_updates,
+              "instances": instances, "wall_time_s": time.time() - start_time, "args": asdict(args)}
+    with open(os.path.join(run_path, "result.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    print(f"{env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} (single-start {test_cost_single:.4f}; best epoch {best['epoch']}, "
+          f"val {best['val_cost']:.4f}), {gradient_updates} gradient updates, {time.time() - start_time:.0f}s -> {run_path}")
+    writer.close()

@@ -1,0 +1,309 @@
+"""PPO: Proximal Policy Optimization (Schulman et al. 2017) with a learned critic, as RL4CO runs it for
+combinatorial optimization in "Baseline-Free Policy Optimization for Neural Combinatorial
+Optimization".
+
+The whole construction is one action: one trajectory per instance, a trajectory-level ratio
+exp(logp_new(tau) - logp_old(tau)). The critic (its own AM encoder and an MLP value head on each
+node, averaged over the nodes) predicts the episode cost V(x) ~ E[C(tau) | x]; the advantage is
+A = V(x) - C(tau) (= R(tau) - (-V(x)) with R = -C), computed once per batch with the critic
+detached. Loss = clipped surrogate (eps 0.2) + 0.5 * Huber(V(x), C(tau)) - ent_coef * entropy
+(ent_coef 0 by default), one Adam over actor and critic; K = 2 inner epochs over minibatches of a
+quarter of the batch: 8 gradient updates per batch. Fresh instances every epoch; RL4CO reuses one
+fixed training set, which `--reuse-train-set` reproduces.
+
+Batch norm and the ratio: the minibatches are composed once per batch and the old log-likelihoods
+(and old values) scored per minibatch before any update, with the composition its updates use, so
+that the ratio is exactly 1 at each minibatch's first update.
+
+Usage:
+    python ppo.py --env tsp100 --seed 42
+    python ppo.py --env tsp20 --epochs 3 --train-size 20000 --val-size 1000 --test-size 1000
+    tensorboard --logdir runs
+"""
+
+import json
+import math
+import os
+import random
+import sys
+import time
+from collections import defaultdict
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+from common import (AttentionModel, Encoder, evaluate, generate, index_instances, kool_dataset, make_env, resolve_device, save_atomic,
+                    tour_cost)
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment (the algorithm), part of the run name"""
+    env: str = "tsp50"
+    """the problem: tsp<N> or cvrp<N> (N customers), e.g. tsp50, tsp100, cvrp50, cvrp100"""
+    seed: int = 42
+    """seed of python, numpy, torch and the training-instance generator"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    device: str = "auto"
+    """auto (cuda if available, else cpu), cpu, cuda or cuda:<index>"""
+    dtype: Literal["auto", "fp32", "fp16", "bf16"] = "auto"
+    """autocast precision: auto = fp16 on CUDA (with a GradScaler), fp32 on the CPU"""
+    epochs: int = 100
+    """number of training epochs"""
+    train_size: int = 100_000
+    """fresh training instances per epoch (the last batch may be smaller)"""
+    batch_size: int = 256
+    """training instances per batch"""
+    lr: float = 1e-4
+    """Adam learning rate"""
+    max_grad_norm: float = 1.0
+    """gradient norm clipping threshold"""
+    n_layers: int = 6
+    """encoder layers of the Attention Model"""
+    n_heads: int = 8
+    """attention heads"""
+    embed_dim: int = 128
+    """embedding dimension"""
+    normalization: Literal["batch", "instance"] = "batch"
+    """normalization in the encoder layers"""
+    val_size: int = 10_000
+    """validation instances: the first K of Kool et al.'s fixed set (seed 4321)"""
+    test_size: int = 10_000
+    """test instances: the first K of Kool et al.'s fixed set (seed 1234)"""
+    eval_batch_size: int = 1024
+    """batch size of greedy evaluation"""
+    run_dir: str = "runs"
+    """folder that receives runs/<run_name>/ with TensorBoard logs, checkpoints and result.json"""
+
+    # Algorithm specific arguments
+    update_epochs: int = 2
+    """K: inner epochs over the stored trajectories of each batch"""
+    minibatch_fraction: float = 0.25
+    """fraction of the batch's instances in one minibatch"""
+    clip_coef: float = 0.2
+    """PPO-clip epsilon of the trajectory-level ratio"""
+    vf_coef: float = 0.5
+    """weight of the critic's Huber loss"""
+    ent_coef: float = 0.0
+    """weight of the entropy bonus (mean per-step entropy)"""
+    critic_hidden: int = 512
+    """hidden units of the critic's value head"""
+    reuse_train_set: bool = False
+    """reproduce RL4CO: draw one set of train_size instances and train on it every epoch"""
+
+    # to be filled in runtime
+    num_minibatches: int = 0
+    """minibatches per inner epoch (computed: 1 / minibatch_fraction)"""
+    num_batches_per_epoch: int = 0
+    """batches per epoch (computed)"""
+    updates_per_batch: int = 0
+    """gradient updates per batch (computed)"""
+    total_gradient_updates: int = 0
+    """planned gradient updates of the whole run (computed)"""
+
+
+def ppo_advantage(cost: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+    """A = V(x) - C(tau) with the critic's predicted cost V(x) detached; cost, value (B,) -> (B,).
+
+    Positive when the sampled tour is cheaper than the critic expected.
+    """
+    return value.detach() - cost
+
+
+def ppo_loss(log_likelihood, old_log_likelihood, advantage, value, cost, entropy,
+             clip_coef: float, vf_coef: float, ent_coef: float):
+    """Clipped surrogate on the trajectory-level ratio + vf_coef * Huber(V, C) - ent_coef * entropy.
+
+    log_likelihood, old_log_likelihood, advantage, value, cost: (b,); entropy: (b, T) per step.
+    Surrogate: -mean(min(r A, clip(r, 1 -+ eps) A)), r = exp(logp_new - logp_old) (Schulman et al.
+    2017, Eq. 7). Returns (loss, policy_loss, value_loss, approx_kl, clipfrac).
+    """
+    log_ratio = log_likelihood - old_log_likelihood  # (b,)
+    ratio = log_ratio.exp()
+    surrogate = torch.min(ratio * advantage, ratio.clamp(1.0 - clip_coef, 1.0 + clip_coef) * advantage)
+    policy_loss = -surrogate.mean()
+    value_loss = F.huber_loss(value, cost)
+    loss = policy_loss + vf_coef * value_loss - ent_coef * entropy.mean()
+    with torch.no_grad():
+        approx_kl = ((ratio - 1.0) - log_ratio).mean()
+        clipfrac = ((ratio - 1.0).abs() > clip_coef).float().mean()
+    return loss, policy_loss, value_loss, approx_kl, clipfrac
+
+
+class Critic(nn.Module):
+    """V(x): the expected cost of the policy's tour on x. Its own AM encoder; an MLP on every node
+    embedding, averaged over the nodes (RL4CO's critic for CO)."""
+
+    def __init__(self, env, embed_dim, n_layers, n_heads, normalization, hidden):
+        super().__init__()
+        self.encoder = Encoder(env, embed_dim, n_layers, n_heads, normalization=normalization)
+        self.head = nn.Sequential(nn.Linear(embed_dim, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+
+    def forward(self, instance: dict) -> torch.Tensor:
+        return self.head(self.encoder(instance)).mean(dim=(1, 2)).float()  # (B, n, 1) -> (B,)
+
+
+def fail(message: str):
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        env = make_env(args.env)
+        device, amp_dtype = resolve_device(args.device, args.dtype)
+    except ValueError as error:
+        fail(str(error))
+    for name in ("epochs", "train_size", "batch_size", "val_size", "test_size", "eval_batch_size"):
+        if getattr(args, name) < 1:
+            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is invalid: expected an integer >= 1")
+    for name in ("val_size", "test_size"):
+        if getattr(args, name) > 10_000:
+            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is too large: the fixed sets have 10000")
+    if args.update_epochs < 1:
+        fail(f"--update-epochs {args.update_epochs} is invalid: expected an integer >= 1")
+    for name in ("clip_coef", "critic_hidden"):
+        if not getattr(args, name) > 0:
+            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is invalid: expected a number > 0")
+    for name in ("vf_coef", "ent_coef"):
+        if not getattr(args, name) >= 0:
+            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is invalid: expected a number >= 0")
+    args.num_minibatches = round(1 / args.minibatch_fraction) if 0 < args.minibatch_fraction <= 1 else 0
+    last_batch = args.train_size % args.batch_size
+    if (not 0 < args.minibatch_fraction <= 1 or abs(args.num_minibatches * args.minibatch_fraction - 1) > 1e-9
+            or args.batch_size % args.num_minibatches or 0 < last_batch < args.num_minibatches):
+        fail(f"--minibatch-fraction {args.minibatch_fraction} is invalid with --batch-size {args.batch_size}: "
+             "expected 1/k for an integer k that divides the batch size (e.g. 1, 0.5, 0.25)"
+             + (f", and a last batch (here {last_batch}) of at least k instances" if last_batch else ""))
+    args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
+    args.updates_per_batch = args.update_epochs * args.num_minibatches
+    args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
+    run_name = f"{env.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_path = os.path.join(args.run_dir, run_name)
+    print(f"run {run_name}: {device}, autocast {amp_dtype}, {args.num_batches_per_epoch} batches/epoch, "
+          f"{args.updates_per_batch} gradient update(s)/batch, {args.total_gradient_updates} planned in total")
+    writer = SummaryWriter(run_path)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    generator = torch.Generator(device).manual_seed(args.seed)
+    val_set, test_set = kool_dataset(env, "val", args.val_size), kool_dataset(env, "test", args.test_size)
+
+    policy = AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization).to(device)
+    critic = Critic(env, args.embed_dim, args.n_layers, args.n_heads, args.normalization, args.critic_hidden).to(device)
+    parameters = list(policy.parameters()) + list(critic.parameters())
+    optimizer = torch.optim.Adam(parameters, lr=args.lr)  # one optimizer for actor and critic, as RL4CO
+    # fp16 needs loss scaling against gradient underflow; bf16 and fp32 do not.
+    scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
+    autocast = lambda: torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None)  # noqa: E731
+
+    train_set = generate(env, args.train_size, device, generator) if args.reuse_train_set else None
+
+    gradient_updates, instances, best_val_cost, best_epoch = 0, 0, math.inf, -1
+    start_time = time.time()
+    for epoch in range(args.epochs):
+        policy.train()
+        critic.train()
+        epoch_start, epoch_costs = time.time(), []
+        for batch_idx in range(args.num_batches_per_epoch):
+            batch_size = min(args.batch_size, args.train_size - batch_idx * args.batch_size)
+            if args.reuse_train_set:
+                first = batch_idx * args.batch_size
+                instance = index_instances(train_set, slice(first, first + batch_size))
+            else:
+                instance = generate(env, batch_size, device, generator)
+
+            # ROLLOUT: one sample per instance at T = 1, without gradients
+            with torch.no_grad(), autocast():
+                actions = policy(instance, "sample").actions  # (B, 1, T)
+            cost = tour_cost(env, instance, actions)[:, 0]  # (B,)
+
+            # OLD LOG-LIKELIHOODS AND VALUES: score each minibatch before any update, with the
+            # composition its updates will use, so batch-norm statistics match (ratio exactly 1).
+            minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)
+            old_log_likelihood, old_value = torch.empty_like(cost), torch.empty_like(cost)  # (B,), (B,)
+            with torch.no_grad(), autocast():
+                for mb in minibatches:
+                    old_log_likelihood[mb] = policy(index_instances(instance, mb), actions=actions[mb]).log_likelihood[:, 0]
+                    old_value[mb] = critic(index_instances(instance, mb))  # (b,)
+
+            # ADVANTAGES over the full batch, before minibatching
+            advantage = ppo_advantage(cost, old_value)  # (B,)
+
+            # UPDATE: K inner epochs over the same minibatches, in a fresh order each time
+            stats = defaultdict(list)
+            for update_epoch in range(args.update_epochs):
+                for j in torch.randperm(args.num_minibatches).tolist():
+                    mb = minibatches[j]
+                    with autocast():
+                        out = policy(index_instances(instance, mb), actions=actions[mb])
+                        value = critic(index_instances(instance, mb))  # (b,)
+                    loss, policy_loss, value_loss, approx_kl, clipfrac = ppo_loss(
+                        out.log_likelihood[:, 0], old_log_likelihood[mb], advantage[mb], value, cost[mb],
+                        out.entropy[:, 0], args.clip_coef, args.vf_coef, args.ent_coef)
+                    optimizer.zero_grad(set_to_none=True)
+                    scaler.scale(loss).backward()
+                    scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
+                    grad_norm = torch.nn.utils.clip_grad_norm_(parameters, args.max_grad_norm)
+                    scaler.step(optimizer)  # optimizer.step(), unless fp16 found inf/nan gradients
+                    gradient_updates += 1
+                    scaler.update()
+                    for key, scalar in [("policy_loss", policy_loss), ("value_loss", value_loss), ("grad_norm", grad_norm),
+                                       ("approx_kl", approx_kl), ("clipfrac", clipfrac), ("entropy", out.entropy.mean())]:
+                        stats[key].append(scalar.detach())
+            instances += batch_size
+
+            # LOGGING (the .item() calls sync with the GPU once per batch)
+            epoch_costs.append(cost.mean().item())
+            writer.add_scalar("charts/cost", epoch_costs[-1], instances)
+            writer.add_scalar("charts/gradient_updates", gradient_updates, instances)
+            writer.add_scalar("charts/instances", instances, instances)
+            writer.add_scalar("charts/temperature", 1.0, instances)
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], instances)
+            writer.add_scalar("charts/SPS", instances / (time.time() - start_time), instances)
+            for key, values in stats.items():  # the mean over all minibatches of the batch
+                writer.add_scalar(f"losses/{key}", torch.stack(values).float().mean().item(), instances)
+            writer.add_scalar("losses/advantage_std", advantage.std().item(), instances)
+
+        # VALIDATION, CHECKPOINTS
+        val_cost = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
+        writer.add_scalar("val/cost", val_cost, epoch)
+        writer.add_scalar("val/cost_vs_updates", val_cost, gradient_updates)
+        checkpoint = {"model": policy.state_dict(), "critic": critic.state_dict(), "args": asdict(args), "epoch": epoch,
+                      "gradient_updates": gradient_updates, "val_cost": val_cost}
+        if val_cost < best_val_cost:
+            best_val_cost, best_epoch = val_cost, epoch
+            save_atomic(checkpoint, os.path.join(run_path, "best.pt"))
+        save_atomic({**checkpoint, "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict()},
+                    os.path.join(run_path, "last.pt"))
+        print(f"epoch {epoch}: train cost {np.mean(epoch_costs):.4f}, val cost {val_cost:.4f} "
+              f"(best {best_val_cost:.4f} @ {best_epoch}), "
+              f"{gradient_updates} updates, {time.time() - epoch_start:.1f}s")
+
+    # TEST: reload the best checkpoint from disk and evaluate it on the fixed test set
+    best = torch.load(os.path.join(run_path, "best.pt"), map_location=device, weights_only=True)
+    best_policy = AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization)
+    best_policy.load_state_dict(best["model"])
+    test_cost = evaluate(best_policy.to(device), test_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
+    writer.add_scalar("test/cost", test_cost, best["epoch"])
+    result = {"env": env.name, "algorithm": args.exp_name, "seed": args.seed, "best_epoch": best["epoch"],
+              "best_val_cost": best["val_cost"], "test_cost": test_cost, "gradient_updates": gradient_updates,
+              "instances": instances, "wall_time_s": time.time() - start_time, "args": asdict(args)}
+    with open(os.path.join(run_path, "result.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    print(f"{env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} (best epoch {best['epoch']}, "
+          f"val {best['val_cost']:.4f}), {gradient_updates} gradient updates, {time.time() - start_time:.0f}s -> {run_path}")
+    writer.close()
