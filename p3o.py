@@ -255,6 +255,8 @@ if __name__ == "__main__":
                 writer.add_scalar(f"losses/{key}", torch.stack(values).float().mean().item(), instances)
             writer.add_scalar("losses/advantage_std", advantage.std().item(), instances)
 
+        train_time = time.time() - epoch_start
+        writer.add_scalar("charts/batch_time_ms", 1000 * train_time / args.num_batches_per_epoch, epoch)
         # VALIDATION, CHECKPOINTS
         val_cost = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
         writer.add_scalar("val/cost", val_cost, epoch)
@@ -268,7 +270,8 @@ if __name__ == "__main__":
                     os.path.join(run_path, "last.pt"))
         print(f"epoch {epoch}: train cost {np.mean(epoch_costs):.4f}, val cost {val_cost:.4f} "
               f"(best {best_val_cost:.4f} @ {best_epoch}), temperature {temperature:.2f}, "
-              f"{gradient_updates} updates, {time.time() - epoch_start:.1f}s")
+              f"{gradient_updates} updates, "
+              f"{1000 * train_time / args.num_batches_per_epoch:.0f} ms/batch, epoch {time.time() - epoch_start:.1f}s")
 
     # TEST: reload the best checkpoint from disk and evaluate it on the fixed test set
     best = torch.load(os.path.join(run_path, "best.pt"), map_location=device, weights_only=True)

@@ -261,6 +261,8 @@ if __name__ == "__main__":
             writer.add_scalar("losses/advantage_std", advantage.std().item() if batch_size > 1 else 0.0, instances)
             writer.add_scalar("losses/entropy", entropy.mean().item(), instances)
 
+        train_time = time.time() - epoch_start
+        writer.add_scalar("charts/batch_time_ms", 1000 * train_time / args.num_batches_per_epoch, epoch)
         # VALIDATION, BASELINE UPDATE, CHECKPOINTS
         val_cost = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
         writer.add_scalar("val/cost", val_cost, epoch)
@@ -277,7 +279,8 @@ if __name__ == "__main__":
                      "baseline": baseline.state_dict()}, os.path.join(run_path, "last.pt"))
         print(f"epoch {epoch}: train cost {np.mean(epoch_costs):.4f}, val cost {val_cost:.4f} "
               f"(best {best_val_cost:.4f} @ {best_epoch}), baseline {'updated' if bl_info['updated'] else 'kept'} "
-              f"(p={bl_info['p_value']:.3g}), {gradient_updates} updates, {time.time() - epoch_start:.1f}s")
+              f"(p={bl_info['p_value']:.3g}), {gradient_updates} updates, "
+              f"{1000 * train_time / args.num_batches_per_epoch:.0f} ms/batch, epoch {time.time() - epoch_start:.1f}s")
 
     # TEST: reload the best checkpoint from disk and evaluate it on the fixed test set
     best = torch.load(os.path.join(run_path, "best.pt"), map_location=device, weights_only=True)

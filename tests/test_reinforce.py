@@ -100,3 +100,20 @@ def test_short_training_beats_a_random_policy(tmp_path):
     assert result["test_cost"] < 3.6
     train_cost = [v for _, v in scalars["charts/cost"]]
     assert sum(train_cost[-5:]) / 5 < sum(train_cost[:5]) / 5 - 0.8
+
+
+def test_rl4co_eval_mode_freezes_batch_norm_statistics_after_epoch_0(tmp_path):
+    def last_checkpoint(epochs, *flags):
+        _, run_path = run_script("reinforce.py", tmp_path / f"{epochs}{''.join(flags)}", "--env", "tsp10", *TINY,
+                                 "--bl-eval-size", "64", "--epochs", str(epochs), *flags)
+        return read_run(run_path)[3]["model"]
+
+    one, two = last_checkpoint(1, "--rl4co-eval-mode"), last_checkpoint(2, "--rl4co-eval-mode")
+    default_two = last_checkpoint(2)
+    stats = [k for k in one if k.endswith("running_mean") or k.endswith("running_var")]
+    assert stats
+    # With the quirk, epoch 1 trains in eval mode: the weights move but the statistics do not.
+    assert all(torch.equal(one[k], two[k]) for k in stats)
+    assert not torch.equal(one["encoder.init_embed.weight"], two["encoder.init_embed.weight"])
+    # By default epoch 1 trains in train mode and updates them.
+    assert not any(torch.equal(one[k], default_two[k]) for k in stats)

@@ -1,0 +1,258 @@
+"""The four other algorithms: advantage and loss math on hand-made numbers, the ratio at the first
+update, one real update, and subprocess runs of every script."""
+
+import math
+import os
+import re
+
+import pytest
+import torch
+
+from common import AttentionModel, generate, make_env, tour_cost
+from grpo import grpo_advantage, grpo_loss, temperature_at
+from helpers import RESULT_KEYS, ROOT, SHARED_TB_KEYS, TINY, read_run, run_script
+from p3o import p3o_advantage, p3o_loss
+from pomo import pomo_loss
+from ppo import Critic, ppo_advantage, ppo_loss
+
+SCRIPTS = ["reinforce.py", "pomo.py", "grpo.py", "p3o.py", "ppo.py"]
+
+
+def shared_args_block(script):
+    with open(os.path.join(ROOT, script)) as f:
+        text = f.read()
+    match = re.search(r"class Args:\n(.*?)    # Algorithm specific arguments\n", text, re.S)
+    assert match, f"{script}: no shared Args block before '# Algorithm specific arguments'"
+    return match.group(1)
+
+
+def test_shared_args_blocks_are_identical():
+    reference = shared_args_block("reinforce.py")
+    for name in ("--env", "seed", "epochs", "train_size", "batch_size", "lr:", "val_size", "test_size", "n_layers",
+                 "n_heads", "embed_dim", "dtype", "device", "run_dir"):
+        assert name.strip("-") in reference
+    for script in SCRIPTS[1:]:
+        assert shared_args_block(script) == reference, f"{script}'s shared Args block differs from reinforce.py's"
+
+
+# -- advantages ---------------------------------------------------------------------------------
+
+def test_pomo_shared_baseline():
+    cost = torch.tensor([[1.0, 2.0, 3.0, 6.0], [5.0, 5.0, 5.0, 5.0]])
+    log_likelihood = torch.zeros(2, 4, requires_grad=True)
+    loss, advantage = pomo_loss(cost, log_likelihood)
+    assert advantage.tolist() == [[2.0, 1.0, 0.0, -3.0], [0.0, 0.0, 0.0, 0.0]]
+    loss.backward()
+    assert torch.allclose(log_likelihood.grad, -advantage / 8)
+
+
+def test_grpo_advantage():
+    cost = torch.tensor([[1.0, 2.0, 3.0, 4.0], [7.0, 7.0, 7.0, 7.0], [1.0, 3.0, 1.0, 3.0]])
+    advantage = grpo_advantage(cost, eps=1e-4)
+    sample_std = math.sqrt(5.0 / 3.0)  # of (1, 2, 3, 4), Bessel-corrected
+    assert torch.allclose(advantage[0], torch.tensor([1.5, 0.5, -0.5, -1.5]) / sample_std)
+    assert torch.equal(advantage[1], torch.zeros(4))  # equal costs: finite zeros, not 0/0
+    assert torch.allclose(advantage.mean(1), torch.zeros(3), atol=1e-6)
+    assert (advantage[2, [0, 2]] > 0).all() and (advantage[2, [1, 3]] < 0).all()  # lower cost, positive
+    # Affine invariance in the cost: scaling and shifting a group does not change its advantages.
+    assert torch.allclose(grpo_advantage(3.0 * cost[:1] + 10.0, 1e-4), advantage[:1], atol=1e-5)
+
+
+def test_p3o_advantage():
+    cost = torch.tensor([[1.0, 3.0], [4.0, 2.0], [5.0, 5.0]])
+    assert p3o_advantage(cost).tolist() == [2.0, -2.0, 0.0]  # A = C(tau2) - C(tau1)
+
+
+def test_ppo_advantage_is_detached_value_minus_cost():
+    value = torch.tensor([5.0, 5.0], requires_grad=True)
+    advantage = ppo_advantage(torch.tensor([4.0, 6.0]), value)
+    assert advantage.tolist() == [1.0, -1.0] and not advantage.requires_grad
+
+
+def test_temperature_schedule():
+    schedule = [temperature_at(e, 100, 2.0, 1.0, 0.3) for e in (0, 15, 30, 31, 99)]
+    assert schedule == pytest.approx([2.0, 1.5, 1.0, 1.0, 1.0])
+    assert temperature_at(0, 10, 2.0, 1.0, 0.0) == 1.0
+
+
+# -- clipped losses on hand-made ratios ---------------------------------------------------------
+
+def test_grpo_loss_clipping():
+    old = torch.zeros(1, 3)
+    log_likelihood = torch.log(torch.tensor([[1.5, 1.1, 1.5]])).requires_grad_()
+    advantage = torch.tensor([[1.0, 1.0, -1.0]])
+    loss, approx_kl, clipfrac = grpo_loss(log_likelihood, old, advantage, 0.2)
+    # min(1.5, 1.2) = 1.2 (clipped), min(1.1, 1.1) = 1.1 (inside), min(-1.5, -1.2) = -1.5 (pessimistic)
+    assert loss.item() == pytest.approx(-(1.2 + 1.1 - 1.5) / 3)
+    loss.backward()
+    # Gradient of -r A / 3 w.r.t. log r is -r A / 3 where unclipped; zero where the clip is active.
+    assert torch.allclose(log_likelihood.grad, torch.tensor([[0.0, -1.1 / 3, 1.5 / 3]]))
+    assert clipfrac.item() == pytest.approx(2 / 3)
+    assert approx_kl.item() == pytest.approx(((0.5 - math.log(1.5)) * 2 + 0.1 - math.log(1.1)) / 3)
+
+
+def test_grpo_loss_ratio_one_gives_the_plain_policy_gradient():
+    advantage = torch.tensor([[1.0, -2.0]])
+    log_likelihood = torch.tensor([[-3.0, -4.0]], requires_grad=True)
+    loss, approx_kl, clipfrac = grpo_loss(log_likelihood, log_likelihood.detach(), advantage, 0.2)
+    loss.backward()
+    assert torch.allclose(log_likelihood.grad, -advantage / 2)
+    assert approx_kl.item() == 0.0 and clipfrac.item() == 0.0
+
+
+def test_p3o_loss_joint_clip():
+    old = torch.zeros(3, 2)
+    # delta = 0.5 (outside +-0.2), 0.1 (inside), 0.5 with a negative advantage
+    log_likelihood = torch.tensor([[0.5, 0.0], [0.1, 0.0], [0.5, 0.0]], requires_grad=True)
+    advantage = torch.tensor([1.0, 1.0, -1.0])
+    loss, approx_kl, clipfrac = p3o_loss(log_likelihood, old, advantage, 0.2)
+    # min(0.5, 0.2) = 0.2 (clipped), min(0.1, 0.1) = 0.1, min(-0.5, -0.2) = -0.5 (unclipped side)
+    assert loss.item() == pytest.approx(-(0.2 + 0.1 - 0.5) / 3)
+    loss.backward()
+    assert torch.allclose(log_likelihood.grad, torch.tensor([[0.0, 0.0], [-1 / 3, 1 / 3], [1 / 3, -1 / 3]]))
+    assert clipfrac.item() == pytest.approx(2 / 3)
+    # The clip is around delta_old, not around 0.
+    shifted_old = torch.tensor([[0.4, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    loss_shifted, _, clipfrac_shifted = p3o_loss(log_likelihood.detach(), shifted_old, advantage, 0.2)
+    assert loss_shifted.item() == pytest.approx(-(0.5 + 0.1 - 0.5) / 3)
+
+
+def test_ppo_loss_parts():
+    log_likelihood = torch.log(torch.tensor([1.5, 1.0]))
+    advantage = torch.tensor([1.0, -1.0])
+    value, cost = torch.tensor([3.0, 5.0]), torch.tensor([3.5, 8.0])
+    entropy = torch.ones(2, 4)
+    loss, policy_loss, value_loss, approx_kl, clipfrac = ppo_loss(
+        log_likelihood, torch.zeros(2), advantage, value, cost, entropy, 0.2, 0.5, 0.01)
+    assert policy_loss.item() == pytest.approx(-(1.2 - 1.0) / 2)
+    assert value_loss.item() == pytest.approx((0.5 * 0.5 ** 2 + (3.0 - 0.5)) / 2)  # Huber, delta 1
+    assert loss.item() == pytest.approx(policy_loss.item() + 0.5 * value_loss.item() - 0.01)
+    assert clipfrac.item() == 0.5
+
+
+# -- batch norm and the ratio -------------------------------------------------------------------
+
+def test_minibatch_composition_changes_batch_norm_log_likelihoods():
+    """Why the scripts score old log-probs per minibatch: under batch norm in train mode the
+    full-batch rollout's log-likelihoods differ from the minibatch's, the minibatch's own do not."""
+    env = make_env("tsp10")
+    inst = generate(env, 32, "cpu", torch.Generator().manual_seed(0))
+    torch.manual_seed(0)
+    policy = AttentionModel(env, embed_dim=32, n_layers=2, n_heads=4).train()
+    with torch.no_grad():
+        out = policy(inst, "sample", num_traj=4)
+        mb = torch.arange(8)
+        sub = {k: v[mb] for k, v in inst.items()}
+        old = policy(sub, actions=out.actions[mb]).log_likelihood
+    new = policy(sub, actions=out.actions[mb]).log_likelihood
+    assert torch.equal(new, old)  # same composition: the ratio is exactly 1
+    assert (out.log_likelihood[mb] - old).abs().max() > 1e-4  # full-batch statistics: it would not be
+
+
+@pytest.mark.parametrize("script", ["grpo.py", "p3o.py", "ppo.py"])
+@pytest.mark.parametrize("normalization", ["batch", "instance"])
+def test_ratio_is_exactly_one_without_parameter_change(tmp_path, script, normalization):
+    # With lr 0 the parameters never move, so every update sees ratio 1 if and only if the old
+    # log-likelihoods were scored exactly as the update scores the new ones.
+    _, run_path = run_script(script, tmp_path, "--env", "tsp10", *TINY, "--epochs", "1", "--lr", "0",
+                             "--normalization", normalization)
+    _, scalars, _, _ = read_run(run_path)
+    assert all(v == 0.0 for _, v in scalars["losses/approx_kl"])
+    assert all(v == 0.0 for _, v in scalars["losses/clipfrac"])
+
+
+# -- one real update lowers the loss it optimises -----------------------------------------------
+
+def loss_before_and_after_one_update(algorithm):
+    env = make_env("tsp10")
+    inst = generate(env, 64, "cpu", torch.Generator().manual_seed(0))
+    torch.manual_seed(0)
+    policy = AttentionModel(env, embed_dim=32, n_layers=2, n_heads=4)
+    critic = Critic(env, 32, 2, 4, "batch", 64)
+    optimizer = torch.optim.Adam(list(policy.parameters()) + list(critic.parameters()), lr=1e-4)
+    num_traj = {"pomo": 4, "grpo": 4, "p3o": 2, "ppo": 1}[algorithm]
+    with torch.no_grad():
+        actions = policy(inst, "sample", num_traj, multistart=algorithm == "pomo").actions
+        old = policy(inst, actions=actions, multistart=algorithm == "pomo").log_likelihood
+        old_value = critic(inst)
+    cost = tour_cost(env, inst, actions)
+
+    def loss_now():
+        out = policy(inst, actions=actions, multistart=algorithm == "pomo")
+        if algorithm == "pomo":
+            return pomo_loss(cost, out.log_likelihood)[0]
+        if algorithm == "grpo":
+            return grpo_loss(out.log_likelihood, old, grpo_advantage(cost, 1e-4), 0.2)[0]
+        if algorithm == "p3o":
+            return p3o_loss(out.log_likelihood, old, p3o_advantage(cost), 0.2)[0]
+        return ppo_loss(out.log_likelihood[:, 0], old[:, 0], ppo_advantage(cost[:, 0], old_value), critic(inst),
+                        cost[:, 0], out.entropy[:, 0], 0.2, 0.5, 0.0)[0]
+
+    before = loss_now()
+    optimizer.zero_grad()
+    before.backward()
+    optimizer.step()
+    return before.item(), loss_now().item()
+
+
+@pytest.mark.parametrize("algorithm", ["pomo", "grpo", "p3o", "ppo"])
+def test_one_update_lowers_the_loss(algorithm):
+    before, after = loss_before_and_after_one_update(algorithm)
+    assert after < before - 1e-4, (before, after)
+
+
+# -- subprocess runs of every script ------------------------------------------------------------
+
+EXTRA_TB_KEYS = {"reinforce.py": {"losses/entropy"}, "pomo.py": {"val/cost_single", "test/cost_single"},
+                 "grpo.py": {"losses/approx_kl", "losses/clipfrac", "losses/entropy"},
+                 "p3o.py": {"losses/approx_kl", "losses/clipfrac", "losses/entropy"},
+                 "ppo.py": {"losses/approx_kl", "losses/clipfrac", "losses/entropy", "losses/value_loss"}}
+UPDATES_PER_BATCH = {"reinforce.py": 1, "pomo.py": 1, "grpo.py": 8, "p3o.py": 8, "ppo.py": 8}
+
+
+@pytest.mark.parametrize("script", SCRIPTS[1:])
+@pytest.mark.parametrize("env", ["tsp10", "cvrp10"])
+def test_smoke_run(tmp_path, script, env):
+    proc, run_path = run_script(script, tmp_path, "--env", env, *TINY)
+    planned = 2 * 4 * UPDATES_PER_BATCH[script]  # 2 epochs of 4 batches (64, 64, 64, 8)
+    assert f"{UPDATES_PER_BATCH[script]} gradient update(s)/batch, {planned} planned in total" in proc.stdout
+    result, scalars, best, last = read_run(run_path)
+    assert RESULT_KEYS <= set(result) and result["env"] == env and result["algorithm"] == script[:-3]
+    assert result["gradient_updates"] == planned == result["args"]["total_gradient_updates"]
+    assert result["args"]["updates_per_batch"] == UPDATES_PER_BATCH[script]
+    assert scalars["charts/gradient_updates"][-1][1] == planned and result["instances"] == 400
+    assert SHARED_TB_KEYS | EXTRA_TB_KEYS[script] <= set(scalars)
+    assert [step for step, _ in scalars["val/cost_vs_updates"]] == [planned // 2, planned]
+    assert best["epoch"] == result["best_epoch"] and last["epoch"] == 1 and "optimizer" in last
+    assert scalars["test/cost"][0][1] == pytest.approx(result["test_cost"])
+    if script in ("grpo.py", "p3o.py"):
+        assert [v for _, v in scalars["charts/temperature"]][0] == 2.0
+    if script == "ppo.py":
+        assert "critic" in best
+
+
+@pytest.mark.parametrize("script", SCRIPTS[1:])
+def test_short_training_beats_a_random_policy(tmp_path, script):
+    # A random tsp10 tour is about 5.2 long, the optimum about 2.87.
+    flags = ["--env", "tsp10", "--n-layers", "2", "--embed-dim", "64", "--batch-size", "128", "--train-size", "1280",
+             "--epochs", "2", "--val-size", "500", "--test-size", "500"]
+    _, run_path = run_script(script, tmp_path, *flags)
+    result, _, _, _ = read_run(run_path)
+    assert result["test_cost"] < 3.6, result["test_cost"]
+
+
+@pytest.mark.parametrize("script, flags, message", [
+    ("grpo.py", ["--group-size", "1"], "--group-size 1 is invalid"),
+    ("grpo.py", ["--minibatch-fraction", "0.3"], "--minibatch-fraction 0.3 is invalid"),
+    ("p3o.py", ["--minibatch-fraction", "0.125", "--batch-size", "100"], "divides the batch size"),
+    ("ppo.py", ["--minibatch-fraction", "0"], "--minibatch-fraction 0.0 is invalid"),
+    ("grpo.py", ["--train-size", "258"], "last batch (here 2)"),
+    ("pomo.py", ["--num-starts", "11"], "--num-starts 11 is invalid for tsp10: expected 2..10"),
+    ("pomo.py", ["--num-starts", "1"], "--num-starts 1 is invalid"),
+    ("reinforce.py", ["--env", "tsp1"], "unknown env 'tsp1'"),
+    ("ppo.py", ["--batch-size", "0"], "--batch-size 0 is invalid"),
+])
+def test_impossible_settings_fail_before_any_work(tmp_path, script, flags, message):
+    proc, run_path = run_script(script, tmp_path, "--env", "tsp10", *flags, check=False)
+    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+    assert run_path is None  # nothing was written
