@@ -20,6 +20,7 @@ length (lower is better); the scripts define reward = -cost where they need one.
 
 import math
 import os
+import random
 import re
 from dataclasses import dataclass
 from typing import NamedTuple, Optional
@@ -501,7 +502,45 @@ def resolve_device(device: str, dtype: str):
 
 
 def save_atomic(obj, path: str) -> None:
-    """torch.save to a temporary file, then rename: a crash mid-write leaves the old file intact."""
+    """torch.save to a temporary file, flush it to disk, then rename over `path`: a crash or a kill
+    mid-write leaves the previous file intact (rename is atomic on POSIX)."""
     tmp = f"{path}.tmp"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def check_writable_dir(path: str) -> None:
+    """Create `path` if needed and prove it takes a file; ValueError naming it otherwise."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe = os.path.join(path, f".write_test_{os.getpid()}")
+        with open(probe, "w"):
+            pass
+        os.remove(probe)
+    except OSError as error:
+        raise ValueError(f"run folder {path!r} is not writable ({error.strerror}): choose another --run-dir") from None
+
+
+def rng_state(generator: torch.Generator) -> dict:
+    """Every random state a run draws from, as tensors and plain values (loadable with weights_only)."""
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    return {"python": random.getstate(), "numpy": (kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, gauss),
+            "torch": torch.get_rng_state(), "generator": generator.get_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+
+def set_rng_state(state: dict, generator: torch.Generator) -> None:
+    random.setstate(state["python"])
+    kind, keys, pos, has_gauss, gauss = state["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
+    torch.set_rng_state(state["torch"])
+    generator.set_state(state["generator"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])

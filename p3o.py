@@ -24,19 +24,20 @@ import json
 import math
 import os
 import random
+import signal
 import sys
 import time
 from collections import defaultdict
 from dataclasses import asdict, dataclass
-from typing import Literal
+from typing import Literal, Optional
 
 import numpy as np
 import torch
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-from common import (AttentionModel, evaluate, generate, index_instances, kool_dataset, make_env, resolve_device, save_atomic,
-                    tour_cost)
+from common import (AttentionModel, check_writable_dir, evaluate, generate, index_instances, kool_dataset, make_env,
+                    resolve_device, rng_state, save_atomic, set_rng_state, tour_cost)
 
 
 @dataclass
@@ -79,6 +80,10 @@ class Args:
     """batch size of greedy evaluation"""
     run_dir: str = "runs"
     """folder that receives runs/<run_name>/ with TensorBoard logs, checkpoints and result.json"""
+    resume: Optional[str] = None
+    """continue the run in this folder (runs/<run_name>) from its last.pt; its flags are the defaults"""
+    max_consecutive_skips: int = 10
+    """stop the run after this many updates in a row with a non-finite loss or gradient"""
 
     # Algorithm specific arguments
     update_epochs: int = 2
@@ -139,23 +144,47 @@ def temperature_at(epoch: int, epochs: int, temp_init: float, temp_final: float,
 
 
 def fail(message: str):
+    """Bad input: one line on stderr, exit status 2, before any work."""
     print(f"error: {message}", file=sys.stderr)
     sys.exit(2)
 
 
 if __name__ == "__main__":
+    script = os.path.basename(__file__)
     args = tyro.cli(Args)
+    resumed = None
+    if args.resume:
+        # The resumed run's flags are the defaults; flags given now override them (e.g. --epochs).
+        try:
+            resumed = torch.load(os.path.join(args.resume, "last.pt"), map_location="cpu", weights_only=True)
+            saved_args = {k: v for k, v in resumed["args"].items() if k in Args.__dataclass_fields__}
+        except Exception as error:  # missing, truncated or foreign file: say which
+            fail(f"--resume {args.resume}: cannot read {os.path.join(args.resume, 'last.pt')} ({type(error).__name__}: {error})")
+        if resumed.get("script") != script:
+            fail(f"--resume {args.resume} is a run of {resumed.get('script')}, not {script}: resume it with that script")
+        args = tyro.cli(Args, default=Args(**{**saved_args, "resume": args.resume}))
+        for name in ("env", "n_layers", "n_heads", "embed_dim", "normalization"):
+            if getattr(args, name) != saved_args[name]:
+                fail(f"--{name.replace('_', '-')} {getattr(args, name)} does not match the run in --resume {args.resume}, "
+                     f"which has {saved_args[name]}: a resumed run keeps its env and model size")
     try:
         env = make_env(args.env)
         device, amp_dtype = resolve_device(args.device, args.dtype)
+        check_writable_dir(args.resume or args.run_dir)
     except ValueError as error:
         fail(str(error))
-    for name in ("epochs", "train_size", "batch_size", "val_size", "test_size", "eval_batch_size"):
+    for name in ("epochs", "train_size", "batch_size", "val_size", "test_size", "eval_batch_size", "n_layers", "n_heads",
+                 "embed_dim", "max_consecutive_skips"):
         if getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')} {getattr(args, name)} is invalid: expected an integer >= 1")
     for name in ("val_size", "test_size"):
         if getattr(args, name) > 10_000:
-            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is too large: the fixed sets have 10000")
+            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is too large: the fixed sets have 10000 instances")
+    if args.embed_dim % args.n_heads:
+        fail(f"--embed-dim {args.embed_dim} is invalid with --n-heads {args.n_heads}: expected a multiple of it")
+    if not args.lr >= 0 or not args.max_grad_norm > 0:
+        fail(f"--lr {args.lr} / --max-grad-norm {args.max_grad_norm} are invalid: expected lr >= 0 and max-grad-norm > 0")
+    # Algorithm specific checks
     if args.update_epochs < 1:
         fail(f"--update-epochs {args.update_epochs} is invalid: expected an integer >= 1")
     for name in ("clip_coef", "temp_init", "temp_final"):
@@ -173,18 +202,16 @@ if __name__ == "__main__":
     args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
     args.updates_per_batch = args.update_epochs * args.num_minibatches
     args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
-    run_name = f"{env.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_path = os.path.join(args.run_dir, run_name)
-    print(f"run {run_name}: {device}, autocast {amp_dtype}, {args.num_batches_per_epoch} batches/epoch, "
-          f"{args.updates_per_batch} gradient update(s)/batch, {args.total_gradient_updates} planned in total")
-    writer = SummaryWriter(run_path)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+    run_path = args.resume or os.path.join(args.run_dir, f"{env.name}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    print(f"{'resuming' if resumed else 'run'} {run_path}: {device}, autocast {amp_dtype}, {args.num_batches_per_epoch} "
+          f"batches/epoch, {args.updates_per_batch} gradient update(s)/batch, {args.total_gradient_updates} planned in total")
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.backends.cudnn.benchmark = not args.torch_deterministic
     generator = torch.Generator(device).manual_seed(args.seed)
     val_set, test_set = kool_dataset(env, "val", args.val_size), kool_dataset(env, "test", args.test_size)
 
@@ -194,13 +221,50 @@ if __name__ == "__main__":
     scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
     autocast = lambda: torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None)  # noqa: E731
 
-    gradient_updates, instances, best_val_cost, best_epoch = 0, 0, math.inf, -1
+    # Loop state; a resumed run takes it, the weights and every random state from last.pt.
+    loop = {"epoch": 0, "batch": 0, "gradient_updates": 0, "instances": 0, "skipped_updates": 0,
+            "best_val_cost": math.inf, "best_epoch": -1, "wall_time_s": 0.0, "epoch_costs": []}
+    if resumed:
+        policy.load_state_dict(resumed["model"])
+        optimizer.load_state_dict(resumed["optimizer"])
+        scaler.load_state_dict(resumed["scaler"])
+        loop = resumed["loop"]
+        set_rng_state(resumed["rng"], generator)
+    gradient_updates, instances, skipped_updates = loop["gradient_updates"], loop["instances"], loop["skipped_updates"]
+    best_val_cost, best_epoch, epoch_costs = loop["best_val_cost"], loop["best_epoch"], loop["epoch_costs"]
+    # purge_step hides the batch scalars a killed run logged after its last checkpoint.
+    writer = SummaryWriter(run_path, purge_step=instances if resumed else None)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
+
+    def training_state(next_epoch, next_batch):
+        """Everything a resumed run needs to continue exactly where this one stands."""
+        state = {"epoch": next_epoch, "batch": next_batch, "gradient_updates": gradient_updates, "instances": instances,
+                "skipped_updates": skipped_updates, "best_val_cost": best_val_cost, "best_epoch": best_epoch,
+                "wall_time_s": loop_start_wall + time.time() - start_time, "epoch_costs": epoch_costs}
+        return {"model": policy.state_dict(), "args": asdict(args), "script": script, "epoch": next_epoch - (next_batch == 0),
+                "gradient_updates": gradient_updates, "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
+                "loop": state, "rng": rng_state(generator)}
+
+    # SIGINT/SIGTERM (Ctrl-C, a preempted node) stop at the end of the current batch with last.pt saved.
+    stop_signals = []
+
+    def request_stop(signum, frame):
+        if stop_signals:
+            raise KeyboardInterrupt  # a second signal stops at once
+        stop_signals.append(signum)
+        print(f"{signal.Signals(signum).name} received: stopping after this batch (send again to stop at once)", flush=True)
+
+    signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGTERM, request_stop)
+
+    skips_in_a_row, loop_start_wall = 0, loop["wall_time_s"]
     start_time = time.time()
-    for epoch in range(args.epochs):
+    for epoch in range(loop["epoch"], args.epochs):
         policy.train()
         temperature = temperature_at(epoch, args.epochs, args.temp_init, args.temp_final, args.temp_anneal_fraction)
-        epoch_start, epoch_costs = time.time(), []
-        for batch_idx in range(args.num_batches_per_epoch):
+        epoch_start = time.time()
+        first_batch = loop["batch"] if epoch == loop["epoch"] else 0
+        for batch_idx in range(first_batch, args.num_batches_per_epoch):
             batch_size = min(args.batch_size, args.train_size - batch_idx * args.batch_size)
             instance = generate(env, batch_size, device, generator)
 
@@ -235,9 +299,21 @@ if __name__ == "__main__":
                     scaler.scale(loss).backward()
                     scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
                     grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), args.max_grad_norm)
-                    scaler.step(optimizer)  # optimizer.step(), unless fp16 found inf/nan gradients
-                    gradient_updates += 1
+                    # A non-finite loss or gradient skips the step instead of poisoning the weights (one host
+                    # sync per update). An fp16 overflow is the GradScaler's business: it skips the step and
+                    # lowers its scale, which is neither a gradient update nor a failure.
+                    if torch.isfinite(loss) and torch.isfinite(grad_norm):
+                        scaler.step(optimizer)  # optimizer.step() at the current loss scale
+                        gradient_updates += 1
+                        skips_in_a_row = 0
+                    elif not (scaler.is_enabled() and torch.isfinite(loss)):
+                        skipped_updates, skips_in_a_row = skipped_updates + 1, skips_in_a_row + 1
+                        if skips_in_a_row >= args.max_consecutive_skips:
+                            sys.exit(f"error: {skips_in_a_row} updates in a row had a non-finite loss or gradient (epoch {epoch}, "
+                                     f"batch {batch_idx}); stopping. They did not change the weights; last.pt and best.pt hold "
+                                     f"the last good epoch. Try a lower --lr or --dtype fp32.")
                     scaler.update()
+
                     for key, scalar in [("policy_loss", loss), ("grad_norm", grad_norm), ("approx_kl", approx_kl),
                                        ("clipfrac", clipfrac), ("entropy", out.entropy.mean())]:
                         stats[key].append(scalar.detach())
@@ -247,31 +323,36 @@ if __name__ == "__main__":
             epoch_costs.append(cost.mean().item())
             writer.add_scalar("charts/cost", epoch_costs[-1], instances)
             writer.add_scalar("charts/gradient_updates", gradient_updates, instances)
+            writer.add_scalar("charts/skipped_updates", skipped_updates, instances)
             writer.add_scalar("charts/instances", instances, instances)
             writer.add_scalar("charts/temperature", temperature, instances)
             writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], instances)
-            writer.add_scalar("charts/SPS", instances / (time.time() - start_time), instances)
+            writer.add_scalar("charts/SPS", instances / (loop_start_wall + time.time() - start_time), instances)
             for key, values in stats.items():  # the mean over all minibatches of the batch
                 writer.add_scalar(f"losses/{key}", torch.stack(values).float().mean().item(), instances)
             writer.add_scalar("losses/advantage_std", advantage.std().item(), instances)
+            if stop_signals:
+                save_atomic(training_state(epoch, batch_idx + 1), os.path.join(run_path, "last.pt"))
+                writer.close()
+                print(f"stopped: saved {os.path.join(run_path, 'last.pt')}; continue with: python {script} --resume {run_path}")
+                sys.exit(128 + stop_signals[0])
 
         train_time = time.time() - epoch_start
-        writer.add_scalar("charts/batch_time_ms", 1000 * train_time / args.num_batches_per_epoch, epoch)
+        writer.add_scalar("charts/batch_time_ms", 1000 * train_time / max(1, args.num_batches_per_epoch - first_batch), epoch)
         # VALIDATION, CHECKPOINTS
         val_cost = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
         writer.add_scalar("val/cost", val_cost, epoch)
         writer.add_scalar("val/cost_vs_updates", val_cost, gradient_updates)
-        checkpoint = {"model": policy.state_dict(), "args": asdict(args), "epoch": epoch,
-                      "gradient_updates": gradient_updates, "val_cost": val_cost}
         if val_cost < best_val_cost:
             best_val_cost, best_epoch = val_cost, epoch
-            save_atomic(checkpoint, os.path.join(run_path, "best.pt"))
-        save_atomic({**checkpoint, "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict()},
-                    os.path.join(run_path, "last.pt"))
-        print(f"epoch {epoch}: train cost {np.mean(epoch_costs):.4f}, val cost {val_cost:.4f} "
-              f"(best {best_val_cost:.4f} @ {best_epoch}), temperature {temperature:.2f}, "
-              f"{gradient_updates} updates, "
-              f"{1000 * train_time / args.num_batches_per_epoch:.0f} ms/batch, epoch {time.time() - epoch_start:.1f}s")
+            save_atomic({"model": policy.state_dict(), "args": asdict(args), "script": script, "epoch": epoch,
+                         "gradient_updates": gradient_updates, "val_cost": val_cost}, os.path.join(run_path, "best.pt"))
+        train_cost, epoch_costs = np.mean(epoch_costs), []
+        save_atomic(training_state(epoch + 1, 0), os.path.join(run_path, "last.pt"))  # the last thing in an epoch
+        print(f"epoch {epoch}: train cost {train_cost:.4f}, val cost {val_cost:.4f} "
+              f"(best {best_val_cost:.4f} @ {best_epoch}), temperature {temperature:.2f}, {gradient_updates} updates, "
+              f"{1000 * train_time / max(1, args.num_batches_per_epoch - first_batch):.0f} ms/batch, "
+              f"epoch {time.time() - epoch_start:.1f}s", flush=True)
 
     # TEST: reload the best checkpoint from disk and evaluate it on the fixed test set
     best = torch.load(os.path.join(run_path, "best.pt"), map_location=device, weights_only=True)
@@ -279,11 +360,12 @@ if __name__ == "__main__":
     best_policy.load_state_dict(best["model"])
     test_cost = evaluate(best_policy.to(device), test_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
     writer.add_scalar("test/cost", test_cost, best["epoch"])
+    wall_time = loop_start_wall + time.time() - start_time
     result = {"env": env.name, "algorithm": args.exp_name, "seed": args.seed, "best_epoch": best["epoch"],
               "best_val_cost": best["val_cost"], "test_cost": test_cost, "gradient_updates": gradient_updates,
-              "instances": instances, "wall_time_s": time.time() - start_time, "args": asdict(args)}
+              "skipped_updates": skipped_updates, "instances": instances, "wall_time_s": wall_time, "args": asdict(args)}
     with open(os.path.join(run_path, "result.json"), "w") as f:
         json.dump(result, f, indent=2)
     print(f"{env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} (best epoch {best['epoch']}, "
-          f"val {best['val_cost']:.4f}), {gradient_updates} gradient updates, {time.time() - start_time:.0f}s -> {run_path}")
+          f"val {best['val_cost']:.4f}), {gradient_updates} gradient updates, {wall_time:.0f}s -> {run_path}")
     writer.close()
