@@ -242,7 +242,7 @@ if __name__ == "__main__":
     gradient_updates, instances, skipped_updates = loop["gradient_updates"], loop["instances"], loop["skipped_updates"]
     best_val_cost, best_epoch, epoch_costs = loop["best_val_cost"], loop["best_epoch"], loop["epoch_costs"]
     # purge_step hides the batch scalars a killed run logged after its last checkpoint.
-    writer = SummaryWriter(run_path, purge_step=instances if resumed else None)
+    writer = SummaryWriter(run_path, purge_step=instances + 1 if resumed else None)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
 
     def training_state(next_epoch, next_batch):

@@ -242,15 +242,11 @@ def test_short_training_beats_a_random_policy(tmp_path, script):
 
 
 @pytest.mark.parametrize("script, flags, message", [
-    ("grpo.py", ["--group-size", "1"], "--group-size 1 is invalid"),
     ("grpo.py", ["--minibatch-fraction", "0.3"], "--minibatch-fraction 0.3 is invalid"),
     ("p3o.py", ["--minibatch-fraction", "0.125", "--batch-size", "100"], "divides the batch size"),
     ("ppo.py", ["--minibatch-fraction", "0"], "--minibatch-fraction 0.0 is invalid"),
     ("grpo.py", ["--train-size", "258"], "last batch (here 2)"),
-    ("pomo.py", ["--num-starts", "11"], "--num-starts 11 is invalid for tsp10: expected 2..10"),
     ("pomo.py", ["--num-starts", "1"], "--num-starts 1 is invalid"),
-    ("reinforce.py", ["--env", "tsp1"], "unknown env 'tsp1'"),
-    ("ppo.py", ["--batch-size", "0"], "--batch-size 0 is invalid"),
 ])
 def test_impossible_settings_fail_before_any_work(tmp_path, script, flags, message):
     proc, run_path = run_script(script, tmp_path, "--env", "tsp10", *flags, check=False)

@@ -1,0 +1,260 @@
+"""Long runs survive interruption, bad input gets a clear answer, numbers are reproducible."""
+
+import json
+import math
+import os
+import runpy
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+import common
+from helpers import ROOT, TINY, read_run, run_script
+
+SCRIPTS = ["reinforce.py", "pomo.py", "grpo.py", "p3o.py", "ppo.py"]
+# 3 epochs of 10 batches: long enough for a signal sent after epoch 0 to land inside the run.
+RESUME_FLAGS = ["--env", "tsp10", "--n-layers", "1", "--embed-dim", "16", "--n-heads", "4", "--batch-size", "16",
+                "--train-size", "160", "--epochs", "3", "--val-size", "32", "--test-size", "32", "--eval-batch-size", "32"]
+
+
+def extra(script):
+    return ["--bl-eval-size", "32"] if script == "reinforce.py" else []
+
+
+def costs(run_path):
+    with open(os.path.join(run_path, "result.json")) as f:
+        result = json.load(f)
+    return {k: result[k] for k in ("test_cost", "best_val_cost", "best_epoch", "gradient_updates", "instances")}
+
+
+def start_and_stop_after_epoch_0(script, run_dir, how):
+    """Start a run, send `how` once it has printed epoch 0, wait; return (process, run folder)."""
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, script), "--run-dir", str(run_dir), *RESUME_FLAGS,
+                             *extra(script)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if line.startswith("epoch 0:"):
+            proc.send_signal(how)
+            break
+    lines += proc.stdout.readlines()
+    proc.wait(timeout=120)
+    runs = [os.path.join(run_dir, d) for d in os.listdir(run_dir)]
+    return proc.returncode, "".join(lines), runs[0]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_sigterm_then_resume_equals_an_uninterrupted_run(tmp_path, script):
+    _, full = run_script(script, tmp_path / "full", *RESUME_FLAGS, *extra(script))
+    code, output, cut = start_and_stop_after_epoch_0(script, tmp_path / "cut", signal.SIGTERM)
+    assert code == 128 + signal.SIGTERM, output
+    assert f"continue with: python {script} --resume {cut}" in output
+    assert not os.path.exists(os.path.join(cut, "result.json"))
+    stopped = torch.load(os.path.join(cut, "last.pt"), weights_only=True)
+    assert stopped["loop"]["epoch"] == 1 and 0 < stopped["loop"]["batch"] <= 10  # stopped inside epoch 1
+    proc, _ = run_script(script, tmp_path / "unused", "--resume", cut)
+    assert "resuming" in proc.stdout
+    assert costs(cut) == costs(full)
+    _, scalars, _, _ = read_run(cut)
+    # TensorBoard holds each batch once, on the same run: steps strictly increase.
+    steps = [step for step, _ in scalars["charts/cost"]]
+    assert steps == list(range(16, 16 * 30 + 1, 16))
+
+
+@pytest.mark.parametrize("script", ["reinforce.py"])
+def test_sigkill_then_resume_from_the_epoch_checkpoint(tmp_path, script):
+    _, full = run_script(script, tmp_path / "full", *RESUME_FLAGS, *extra(script))
+    code, _, cut = start_and_stop_after_epoch_0(script, tmp_path / "cut", signal.SIGKILL)
+    assert code == -signal.SIGKILL
+    assert torch.load(os.path.join(cut, "last.pt"), weights_only=True)["loop"]["epoch"] >= 1
+    run_script(script, tmp_path / "unused", "--resume", cut)
+    assert costs(cut) == costs(full)
+
+
+def test_sigint_stops_with_a_resume_hint(tmp_path):
+    code, output, cut = start_and_stop_after_epoch_0("pomo.py", tmp_path, signal.SIGINT)
+    assert code == 128 + signal.SIGINT and "SIGINT received" in output and "--resume" in output
+    assert os.path.exists(os.path.join(cut, "last.pt"))
+
+
+def test_resume_can_extend_a_finished_run(tmp_path):
+    _, run_path = run_script("pomo.py", tmp_path, *TINY)
+    run_script("pomo.py", tmp_path, "--resume", run_path, "--epochs", "3")
+    result, scalars, _, last = read_run(run_path)
+    assert result["gradient_updates"] == 12 and last["loop"]["epoch"] == 3
+    assert [step for step, _ in scalars["val/cost"]] == [0, 1, 2]
+
+
+KILL_WRITER = """
+import sys, torch
+from common import save_atomic
+for i in range(1000):
+    save_atomic({"i": i, "payload": torch.full((2_000_000,), float(i))}, sys.argv[1])
+"""
+
+
+def test_a_kill_mid_write_leaves_the_previous_checkpoint_intact(tmp_path):
+    path = str(tmp_path / "last.pt")
+    for delay in (0.3, 0.55, 0.8):
+        proc = subprocess.Popen([sys.executable, "-c", KILL_WRITER, path], cwd=ROOT)
+        deadline = time.time() + 60
+        while not os.path.exists(path) and time.time() < deadline:
+            time.sleep(0.01)
+        time.sleep(delay)
+        proc.kill()
+        proc.wait()
+        state = torch.load(path, weights_only=True)  # always a whole checkpoint
+        assert state["payload"].shape == (2_000_000,) and (state["payload"] == state["i"]).all()
+
+
+def test_a_failing_save_keeps_the_old_file_and_no_temporary(tmp_path):
+    path = str(tmp_path / "best.pt")
+    common.save_atomic({"epoch": 1}, path)
+    with pytest.raises(Exception):
+        common.save_atomic({"epoch": 2, "bad": lambda: None}, path)  # cannot be pickled, fails mid-write
+    assert torch.load(path, weights_only=True) == {"epoch": 1}
+    assert os.listdir(tmp_path) == ["best.pt"]
+
+
+# -- numerics -----------------------------------------------------------------------------------
+
+def run_in_process(script, argv, monkeypatch):
+    """Run a script's __main__ here (so a test can patch common), restoring the signal handlers."""
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    monkeypatch.setattr(sys, "argv", [script, *argv])
+    try:
+        runpy.run_path(os.path.join(ROOT, script), run_name="__main__")
+    finally:
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
+
+
+def poison_scores(monkeypatch, every):
+    """Make every `every`-th call of the parallel scorer return NaN log-likelihoods."""
+    original, calls = common.AttentionModel.score, [0]
+
+    def score(self, *args, **kwargs):
+        calls[0] += 1
+        log_likelihood, entropy = original(self, *args, **kwargs)
+        return (log_likelihood * math.nan if calls[0] % every == 0 else log_likelihood), entropy
+
+    monkeypatch.setattr(common.AttentionModel, "score", score)
+
+
+@pytest.mark.parametrize("script", ["reinforce.py", "grpo.py", "ppo.py"])
+def test_non_finite_updates_are_skipped_and_counted(tmp_path, monkeypatch, script):
+    poison_scores(monkeypatch, every=3)
+    run_in_process(script, ["--env", "tsp10", *TINY, "--run-dir", str(tmp_path), *extra(script)], monkeypatch)
+    run_path = os.path.join(tmp_path, os.listdir(tmp_path)[0])
+    result, scalars, best, last = read_run(run_path)
+    planned = result["args"]["total_gradient_updates"]
+    assert result["skipped_updates"] > 0
+    assert result["gradient_updates"] + result["skipped_updates"] == planned
+    assert scalars["charts/skipped_updates"][-1][1] == result["skipped_updates"]
+    assert scalars["charts/gradient_updates"][-1][1] == result["gradient_updates"]
+    assert all(torch.isfinite(v).all() for v in last["model"].values() if v.is_floating_point())
+
+
+def test_many_non_finite_updates_in_a_row_stop_the_run(tmp_path, monkeypatch):
+    poison_scores(monkeypatch, every=1)
+    with pytest.raises(SystemExit) as stop:
+        run_in_process("pomo.py", ["--env", "tsp10", *TINY, "--run-dir", str(tmp_path), "--max-consecutive-skips", "3"],
+                       monkeypatch)
+    assert "3 updates in a row had a non-finite loss or gradient" in str(stop.value.code)
+    assert "Try a lower --lr" in str(stop.value.code)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_fp16_overflow_is_not_a_failure(tmp_path):
+    _, run_path = run_script("reinforce.py", tmp_path, "--env", "tsp10", *TINY, "--device", "cuda", "--dtype", "fp16")
+    result, _, _, _ = read_run(run_path)
+    assert result["skipped_updates"] == 0
+
+
+# -- determinism --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("script", ["grpo.py"])
+def test_same_seed_same_result(tmp_path, script):
+    first = costs(run_script(script, tmp_path / "a", "--env", "cvrp10", *TINY, *extra(script))[1])
+    second = costs(run_script(script, tmp_path / "b", "--env", "cvrp10", *TINY, *extra(script))[1])
+    other = costs(run_script(script, tmp_path / "c", "--env", "cvrp10", *TINY, *extra(script), "--seed", "7")[1])
+    assert first == second
+    assert other["test_cost"] != first["test_cost"]
+
+
+# -- bad input ----------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def finished_runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("finished")
+    return {script: run_script(script, base / script, "--env", "tsp10", *TINY, *extra(script))[1]
+            for script in ("reinforce.py", "grpo.py")}
+
+
+SHARED_CASES = [
+    (["--env", "knapsack50"], "unknown env 'knapsack50': expected tsp<N> or cvrp<N>"),
+    (["--env", "tsp1"], "unknown env 'tsp1'"),
+    (["--batch-size", "0"], "--batch-size 0 is invalid: expected an integer >= 1"),
+    (["--dtype", "fp16", "--device", "cpu"], "--dtype fp16 needs CUDA; on the CPU use --dtype fp32"),
+    (["--run-dir", "README.md/runs"], "run folder 'README.md/runs' is not writable"),
+]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.parametrize("flags, message", SHARED_CASES, ids=[c[0][0] + c[0][1] for c in SHARED_CASES])
+def test_shared_bad_input_in_every_script(tmp_path, script, flags, message):
+    run_dir = [] if "--run-dir" in flags else ["--run-dir", str(tmp_path)]
+    proc = subprocess.run([sys.executable, script, *run_dir, *flags], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1  # one line, no traceback
+
+
+CASES = [
+    ("reinforce.py", ["--device", "cuda"], "--device cuda was asked for but CUDA is not available here"),
+    ("reinforce.py", ["--device", "tpu"], "unknown device 'tpu'"),
+    ("reinforce.py", ["--train-size", "-5"], "--train-size -5 is invalid: expected an integer >= 1"),
+    ("reinforce.py", ["--val-size", "20000"], "--val-size 20000 is too large: the fixed sets have 10000 instances"),
+    ("reinforce.py", ["--embed-dim", "100"], "--embed-dim 100 is invalid with --n-heads 8: expected a multiple of it"),
+    ("reinforce.py", ["--lr", "-1"], "expected lr >= 0 and max-grad-norm > 0"),
+    ("reinforce.py", ["--bl-alpha", "1.5"], "expected beta in [0, 1), alpha in (0, 1)"),
+    ("grpo.py", ["--group-size", "1"], "--group-size 1 is invalid: a group needs >= 2 trajectories"),
+    ("grpo.py", ["--minibatch-fraction", "1.5"], "--minibatch-fraction 1.5 is invalid with --batch-size 256"),
+    ("p3o.py", ["--minibatch-fraction", "-0.25"], "--minibatch-fraction -0.25 is invalid"),
+    ("p3o.py", ["--temp-anneal-fraction", "2"], "--temp-anneal-fraction 2.0 is invalid: expected a number in [0, 1]"),
+    ("ppo.py", ["--vf-coef", "-1"], "--vf-coef -1.0 is invalid: expected a number >= 0"),
+    ("pomo.py", ["--num-starts", "20"], "--num-starts 20 is invalid for tsp10: expected 2..10"),
+    ("grpo.py", ["--resume", "RESUME:reinforce.py"], "is a run of reinforce.py, not grpo.py: resume it with that script"),
+    ("reinforce.py", ["--resume", "RESUME:reinforce.py", "--env", "cvrp10"],
+     "--env cvrp10 does not match the run in --resume"),
+    ("reinforce.py", ["--resume", "RESUME:reinforce.py", "--embed-dim", "64"],
+     "--embed-dim 64 does not match the run in --resume"),
+    ("grpo.py", ["--resume", "RESUME:grpo.py", "--n-layers", "6"], "--n-layers 6 does not match the run in --resume"),
+    ("grpo.py", ["--resume", "no/such/run"], "--resume no/such/run: cannot read no/such/run/last.pt"),
+]
+
+
+@pytest.mark.parametrize("script, flags, message", CASES, ids=[f"{c[0]}{c[1][0]}{c[1][-1]}" for c in CASES])
+def test_bad_input_gets_one_line_and_status_2(tmp_path, finished_runs, script, flags, message):
+    if "cuda" in flags and torch.cuda.is_available():
+        pytest.skip("CUDA is available here")
+    flags = [finished_runs[f[len("RESUME:"):]] if f.startswith("RESUME:") else f for f in flags]
+    env = [] if "--resume" in flags else ["--env", "tsp10"]
+    proc = subprocess.run([sys.executable, script, "--run-dir", str(tmp_path), *env, *flags], cwd=ROOT,
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert os.listdir(tmp_path) == []  # no run folder was made
+
+
+def test_a_truncated_checkpoint_is_refused_clearly(tmp_path, finished_runs):
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    with open(os.path.join(finished_runs["grpo.py"], "last.pt"), "rb") as f:
+        (broken / "last.pt").write_bytes(f.read()[:1000])
+    proc = subprocess.run([sys.executable, "grpo.py", "--resume", str(broken)], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 2 and "cannot read" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
