@@ -40,3 +40,26 @@ def read_run(run_path):
     best = torch.load(os.path.join(run_path, "best.pt"), weights_only=True)
     last = torch.load(os.path.join(run_path, "last.pt"), weights_only=True)
     return result, scalars, best, last
+
+
+def run_in_process(script, run_dir, *flags):
+    """Like run_script, but runs the script's __main__ in this process (no ~1.5 s interpreter and
+    torch start-up): for the many short runs whose exit path is not under test. Returns
+    (captured stdout, run folder)."""
+    import contextlib
+    import io
+    import runpy
+    import signal
+
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    argv, out = sys.argv, io.StringIO()
+    sys.argv = [script, "--run-dir", str(run_dir), *flags]
+    try:
+        with contextlib.redirect_stdout(out):
+            runpy.run_path(os.path.join(ROOT, script), run_name="__main__")
+    finally:
+        sys.argv = argv
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
+    runs = sorted(glob.glob(os.path.join(str(run_dir), "*")))
+    return out.getvalue(), (runs[-1] if runs else None)

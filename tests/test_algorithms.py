@@ -10,7 +10,7 @@ import torch
 
 from common import AttentionModel, generate, make_env, tour_cost
 from grpo import grpo_advantage, grpo_loss, temperature_at
-from helpers import RESULT_KEYS, ROOT, SHARED_TB_KEYS, TINY, read_run, run_script
+from helpers import RESULT_KEYS, ROOT, SHARED_TB_KEYS, TINY, read_run, run_in_process, run_script
 from p3o import p3o_advantage, p3o_loss
 from pomo import pomo_loss
 from ppo import Critic, ppo_advantage, ppo_loss
@@ -154,7 +154,7 @@ def test_minibatch_composition_changes_batch_norm_log_likelihoods():
 def test_ratio_is_exactly_one_without_parameter_change(tmp_path, script, normalization):
     # With lr 0 the parameters never move, so every update sees ratio 1 if and only if the old
     # log-likelihoods were scored exactly as the update scores the new ones.
-    _, run_path = run_script(script, tmp_path, "--env", "tsp10", *TINY, "--epochs", "1", "--lr", "0",
+    _, run_path = run_in_process(script, tmp_path, "--env", "tsp10", *TINY, "--epochs", "1", "--lr", "0",
                              "--normalization", normalization)
     _, scalars, _, _ = read_run(run_path)
     assert all(v == 0.0 for _, v in scalars["losses/approx_kl"])
@@ -236,7 +236,7 @@ def test_short_training_beats_a_random_policy(tmp_path, script):
     # A random tsp10 tour is about 5.2 long, the optimum about 2.87.
     flags = ["--env", "tsp10", "--n-layers", "2", "--embed-dim", "64", "--batch-size", "128", "--train-size", "1280",
              "--epochs", "2", "--val-size", "500", "--test-size", "500"]
-    _, run_path = run_script(script, tmp_path, *flags)
+    _, run_path = run_in_process(script, tmp_path, *flags)
     result, _, _, _ = read_run(run_path)
     assert result["test_cost"] < 3.6, result["test_cost"]
 

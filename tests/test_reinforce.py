@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from common import AttentionModel, generate, make_env
-from helpers import RESULT_KEYS, SHARED_TB_KEYS, TINY, read_run, run_script
+from helpers import RESULT_KEYS, SHARED_TB_KEYS, TINY, read_run, run_in_process, run_script
 from reinforce import (Args, RolloutBaseline, exponential_baseline, one_sided_paired_ttest, reinforce_loss,
                        warmup_alpha)
 
@@ -95,7 +95,7 @@ def test_short_training_beats_a_random_policy(tmp_path):
     # A random tsp10 tour is about 10 * 0.52 = 5.2 long; the optimum is about 2.87.
     flags = ["--env", "tsp10", "--n-layers", "2", "--embed-dim", "64", "--batch-size", "128", "--train-size", "2560",
              "--epochs", "2", "--val-size", "500", "--test-size", "500", "--bl-eval-size", "500"]
-    _, run_path = run_script("reinforce.py", tmp_path, *flags)
+    _, run_path = run_in_process("reinforce.py", tmp_path, *flags)
     result, scalars, _, _ = read_run(run_path)
     assert result["test_cost"] < 3.6
     train_cost = [v for _, v in scalars["charts/cost"]]
@@ -104,7 +104,7 @@ def test_short_training_beats_a_random_policy(tmp_path):
 
 def test_rl4co_eval_mode_freezes_batch_norm_statistics_after_epoch_0(tmp_path):
     def last_checkpoint(epochs, *flags):
-        _, run_path = run_script("reinforce.py", tmp_path / f"{epochs}{''.join(flags)}", "--env", "tsp10", *TINY,
+        _, run_path = run_in_process("reinforce.py", tmp_path / f"{epochs}{''.join(flags)}", "--env", "tsp10", *TINY,
                                  "--bl-eval-size", "64", "--epochs", str(epochs), *flags)
         return read_run(run_path)[3]["model"]
 

@@ -3,17 +3,17 @@
 import json
 import math
 import os
-import runpy
 import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 import torch
 
 import common
-from helpers import ROOT, TINY, read_run, run_script
+from helpers import ROOT, TINY, read_run, run_in_process, run_script
 
 SCRIPTS = ["reinforce.py", "pomo.py", "grpo.py", "p3o.py", "ppo.py"]
 # 3 epochs of 10 batches: long enough for a signal sent after epoch 0 to land inside the run.
@@ -50,7 +50,7 @@ def start_and_stop_after_epoch_0(script, run_dir, how):
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_sigterm_then_resume_equals_an_uninterrupted_run(tmp_path, script):
-    _, full = run_script(script, tmp_path / "full", *RESUME_FLAGS, *extra(script))
+    _, full = run_in_process(script, tmp_path / "full", *RESUME_FLAGS, *extra(script))
     code, output, cut = start_and_stop_after_epoch_0(script, tmp_path / "cut", signal.SIGTERM)
     assert code == 128 + signal.SIGTERM, output
     assert f"continue with: python {script} --resume {cut}" in output
@@ -68,7 +68,7 @@ def test_sigterm_then_resume_equals_an_uninterrupted_run(tmp_path, script):
 
 @pytest.mark.parametrize("script", ["reinforce.py"])
 def test_sigkill_then_resume_from_the_epoch_checkpoint(tmp_path, script):
-    _, full = run_script(script, tmp_path / "full", *RESUME_FLAGS, *extra(script))
+    _, full = run_in_process(script, tmp_path / "full", *RESUME_FLAGS, *extra(script))
     code, _, cut = start_and_stop_after_epoch_0(script, tmp_path / "cut", signal.SIGKILL)
     assert code == -signal.SIGKILL
     assert torch.load(os.path.join(cut, "last.pt"), weights_only=True)["loop"]["epoch"] >= 1
@@ -83,8 +83,8 @@ def test_sigint_stops_with_a_resume_hint(tmp_path):
 
 
 def test_resume_can_extend_a_finished_run(tmp_path):
-    _, run_path = run_script("pomo.py", tmp_path, *TINY)
-    run_script("pomo.py", tmp_path, "--resume", run_path, "--epochs", "3")
+    _, run_path = run_in_process("pomo.py", tmp_path, *TINY)
+    run_in_process("pomo.py", tmp_path, "--resume", run_path, "--epochs", "3")
     result, scalars, _, last = read_run(run_path)
     assert result["gradient_updates"] == 12 and last["loop"]["epoch"] == 3
     assert [step for step, _ in scalars["val/cost"]] == [0, 1, 2]
@@ -123,17 +123,6 @@ def test_a_failing_save_keeps_the_old_file_and_no_temporary(tmp_path):
 
 # -- numerics -----------------------------------------------------------------------------------
 
-def run_in_process(script, argv, monkeypatch):
-    """Run a script's __main__ here (so a test can patch common), restoring the signal handlers."""
-    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    monkeypatch.setattr(sys, "argv", [script, *argv])
-    try:
-        runpy.run_path(os.path.join(ROOT, script), run_name="__main__")
-    finally:
-        for s, handler in handlers.items():
-            signal.signal(s, handler)
-
-
 def poison_scores(monkeypatch, every):
     """Make every `every`-th call of the parallel scorer return NaN log-likelihoods."""
     original, calls = common.AttentionModel.score, [0]
@@ -149,8 +138,7 @@ def poison_scores(monkeypatch, every):
 @pytest.mark.parametrize("script", ["reinforce.py", "grpo.py", "ppo.py"])
 def test_non_finite_updates_are_skipped_and_counted(tmp_path, monkeypatch, script):
     poison_scores(monkeypatch, every=3)
-    run_in_process(script, ["--env", "tsp10", *TINY, "--run-dir", str(tmp_path), *extra(script)], monkeypatch)
-    run_path = os.path.join(tmp_path, os.listdir(tmp_path)[0])
+    _, run_path = run_in_process(script, tmp_path, "--env", "tsp10", *TINY, *extra(script))
     result, scalars, best, last = read_run(run_path)
     planned = result["args"]["total_gradient_updates"]
     assert result["skipped_updates"] > 0
@@ -163,8 +151,7 @@ def test_non_finite_updates_are_skipped_and_counted(tmp_path, monkeypatch, scrip
 def test_many_non_finite_updates_in_a_row_stop_the_run(tmp_path, monkeypatch):
     poison_scores(monkeypatch, every=1)
     with pytest.raises(SystemExit) as stop:
-        run_in_process("pomo.py", ["--env", "tsp10", *TINY, "--run-dir", str(tmp_path), "--max-consecutive-skips", "3"],
-                       monkeypatch)
+        run_in_process("pomo.py", tmp_path, "--env", "tsp10", *TINY, "--max-consecutive-skips", "3")
     assert "3 updates in a row had a non-finite loss or gradient" in str(stop.value.code)
     assert "Try a lower --lr" in str(stop.value.code)
 
@@ -180,9 +167,9 @@ def test_fp16_overflow_is_not_a_failure(tmp_path):
 
 @pytest.mark.parametrize("script", ["grpo.py"])
 def test_same_seed_same_result(tmp_path, script):
-    first = costs(run_script(script, tmp_path / "a", "--env", "cvrp10", *TINY, *extra(script))[1])
-    second = costs(run_script(script, tmp_path / "b", "--env", "cvrp10", *TINY, *extra(script))[1])
-    other = costs(run_script(script, tmp_path / "c", "--env", "cvrp10", *TINY, *extra(script), "--seed", "7")[1])
+    first = costs(run_in_process(script, tmp_path / "a", "--env", "cvrp10", *TINY, *extra(script))[1])
+    second = costs(run_in_process(script, tmp_path / "b", "--env", "cvrp10", *TINY, *extra(script))[1])
+    other = costs(run_in_process(script, tmp_path / "c", "--env", "cvrp10", *TINY, *extra(script), "--seed", "7")[1])
     assert first == second
     assert other["test_cost"] != first["test_cost"]
 
@@ -192,7 +179,7 @@ def test_same_seed_same_result(tmp_path, script):
 @pytest.fixture(scope="module")
 def finished_runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("finished")
-    return {script: run_script(script, base / script, "--env", "tsp10", *TINY, *extra(script))[1]
+    return {script: run_in_process(script, base / script, "--env", "tsp10", *TINY, *extra(script))[1]
             for script in ("reinforce.py", "grpo.py")}
 
 
@@ -203,17 +190,6 @@ SHARED_CASES = [
     (["--dtype", "fp16", "--device", "cpu"], "--dtype fp16 needs CUDA; on the CPU use --dtype fp32"),
     (["--run-dir", "README.md/runs"], "run folder 'README.md/runs' is not writable"),
 ]
-
-
-@pytest.mark.parametrize("script", SCRIPTS)
-@pytest.mark.parametrize("flags, message", SHARED_CASES, ids=[c[0][0] + c[0][1] for c in SHARED_CASES])
-def test_shared_bad_input_in_every_script(tmp_path, script, flags, message):
-    run_dir = [] if "--run-dir" in flags else ["--run-dir", str(tmp_path)]
-    proc = subprocess.run([sys.executable, script, *run_dir, *flags], cwd=ROOT, capture_output=True, text=True)
-    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1  # one line, no traceback
-
-
 CASES = [
     ("reinforce.py", ["--device", "cuda"], "--device cuda was asked for but CUDA is not available here"),
     ("reinforce.py", ["--device", "tpu"], "unknown device 'tpu'"),
@@ -238,17 +214,36 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("script, flags, message", CASES, ids=[f"{c[0]}{c[1][0]}{c[1][-1]}" for c in CASES])
-def test_bad_input_gets_one_line_and_status_2(tmp_path, finished_runs, script, flags, message):
-    if "cuda" in flags and torch.cuda.is_available():
-        pytest.skip("CUDA is available here")
-    flags = [finished_runs[f[len("RESUME:"):]] if f.startswith("RESUME:") else f for f in flags]
-    env = [] if "--resume" in flags else ["--env", "tsp10"]
-    proc = subprocess.run([sys.executable, script, "--run-dir", str(tmp_path), *env, *flags], cwd=ROOT,
-                          capture_output=True, text=True)
-    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1
-    assert os.listdir(tmp_path) == []  # no run folder was made
+def check_bad_inputs(tmp_path, cases):
+    """Run each (script, flags, message) as its own subprocess, a few at a time (each one mostly
+    imports torch), and check: exit status 2, the message, one line, no run folder."""
+    def run(index, script, flags, message):
+        run_dir = tmp_path / str(index)
+        run_dir.mkdir()
+        env_flags = [] if "--resume" in flags or "--env" in flags else ["--env", "tsp10"]
+        dir_flags = [] if "--run-dir" in flags else ["--run-dir", str(run_dir)]
+        proc = subprocess.run([sys.executable, script, *dir_flags, *env_flags, *flags], cwd=ROOT,
+                              capture_output=True, text=True, timeout=120)
+        return script, flags, message, proc, os.listdir(run_dir)
+
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        results = list(pool.map(lambda case: run(*case), [(i, *c) for i, c in enumerate(cases)]))
+    for script, flags, message, proc, left in results:
+        where = f"{script} {' '.join(flags)}: {proc.stderr!r}"
+        assert proc.returncode == 2 and message in proc.stderr, where
+        assert len(proc.stderr.strip().splitlines()) == 1, where  # one line, no traceback
+        assert left == [], where  # no run folder was made
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_shared_bad_input_in_every_script(tmp_path, script):
+    check_bad_inputs(tmp_path, [(script, flags, message) for flags, message in SHARED_CASES])
+
+
+def test_bad_input_gets_one_line_and_status_2(tmp_path, finished_runs):
+    cases = [(script, [finished_runs[f[len("RESUME:"):]] if f.startswith("RESUME:") else f for f in flags], message)
+             for script, flags, message in CASES if not ("cuda" in flags and torch.cuda.is_available())]
+    check_bad_inputs(tmp_path, cases)
 
 
 def test_a_truncated_checkpoint_is_refused_clearly(tmp_path, finished_runs):
