@@ -384,6 +384,7 @@ class AttentionModel(nn.Module):
         # TSP ends after exactly n steps; CVRP after at most 2n (a depot visit after each customer).
         max_steps = env.num_loc if env.problem == "tsp" else 2 * env.num_loc
         actions, log_likelihood, entropy = [], 0.0, []
+        done_check_every = 1 if device.type == "cpu" else 8
         for t in range(max_steps):
             if multistart and t == 0:
                 start = torch.arange(num_traj, device=device) + (env.problem == "cvrp")
@@ -403,9 +404,11 @@ class AttentionModel(nn.Module):
             actions.append(action)
             log_likelihood = log_likelihood + log_p_action
             entropy.append(step_entropy)
-            # The CVRP done check syncs with the device; only test it once a finish is possible.
-            if env.problem == "cvrp" and t >= env.num_loc and bool(state.done.all()):
-                break
+            # The CVRP done check syncs with the device: test it only once a finish is possible and,
+            # on a GPU, every 8th step (idle depot steps after the finish cost nothing but time).
+            if env.problem == "cvrp" and t >= env.num_loc and (t - env.num_loc) % done_check_every == 0:
+                if bool(state.done.all()):
+                    break
         return Decoded(torch.stack(actions, -1), log_likelihood, torch.stack(entropy, -1))
 
     # -- parallel scoring of given actions ------------------------------------------------------

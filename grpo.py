@@ -78,14 +78,16 @@ class Args:
     """validation instances: the first K of Kool et al.'s fixed set (seed 4321)"""
     test_size: int = 10_000
     """test instances: the first K of Kool et al.'s fixed set (seed 1234)"""
-    eval_batch_size: int = 1024
-    """batch size of greedy evaluation"""
+    eval_batch_size: int = 0
+    """batch size of greedy evaluation; 0 = 1024 on CUDA, 128 on the CPU (its decoder keys stay in cache)"""
     run_dir: str = "runs"
     """folder that receives runs/<run_name>/ with TensorBoard logs, checkpoints and result.json"""
     resume: Optional[str] = None
     """continue the run in this folder (runs/<run_name>) from its last.pt; its flags are the defaults"""
     max_consecutive_skips: int = 10
     """stop the run after this many updates in a row with a non-finite loss or gradient"""
+    compile: bool = False
+    """torch.compile the encoder(s): for CUDA; on a 2-core CPU it was slower (1.30 s vs 1.11 s)"""
 
     # Algorithm specific arguments
     group_size: int = 4
@@ -180,6 +182,7 @@ if __name__ == "__main__":
         check_writable_dir(args.resume or args.run_dir)
     except ValueError as error:
         fail(str(error))
+    args.eval_batch_size = args.eval_batch_size or (1024 if device.type == "cuda" else 128)
     for name in ("epochs", "train_size", "batch_size", "val_size", "test_size", "eval_batch_size", "n_layers", "n_heads",
                  "embed_dim", "max_consecutive_skips"):
         if getattr(args, name) < 1:
@@ -225,6 +228,8 @@ if __name__ == "__main__":
     val_set, test_set = kool_dataset(env, "val", args.val_size), kool_dataset(env, "test", args.test_size)
 
     policy = AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization).to(device)
+    if args.compile:
+        policy.encoder.compile()  # in place: checkpoints keep the plain parameter names
     optimizer = torch.optim.Adam(policy.parameters(), lr=args.lr)
     # fp16 needs loss scaling against gradient underflow; bf16 and fp32 do not.
     scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
@@ -274,6 +279,7 @@ if __name__ == "__main__":
         epoch_start = time.time()
         first_batch = loop["batch"] if epoch == loop["epoch"] else 0
         for batch_idx in range(first_batch, args.num_batches_per_epoch):
+            batch_start = time.time()
             batch_size = min(args.batch_size, args.train_size - batch_idx * args.batch_size)
             instance = generate(env, batch_size, device, generator)
 
@@ -340,6 +346,8 @@ if __name__ == "__main__":
             for key, values in stats.items():  # the mean over all minibatches of the batch
                 writer.add_scalar(f"losses/{key}", torch.stack(values).float().mean().item(), instances)
             writer.add_scalar("losses/advantage_std", advantage.std().item(), instances)
+            # after the .item() syncs above, so on a GPU this is the batch's real time
+            writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), instances)
             if stop_signals:
                 save_atomic(training_state(epoch, batch_idx + 1), os.path.join(run_path, "last.pt"))
                 writer.close()
@@ -347,7 +355,6 @@ if __name__ == "__main__":
                 sys.exit(128 + stop_signals[0])
 
         train_time = time.time() - epoch_start
-        writer.add_scalar("charts/batch_time_ms", 1000 * train_time / max(1, args.num_batches_per_epoch - first_batch), epoch)
         # VALIDATION, CHECKPOINTS
         val_cost = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
         writer.add_scalar("val/cost", val_cost, epoch)
