@@ -276,6 +276,8 @@ if __name__ == "__main__":
                 sys.exit(128 + stop_signals[0])
 
         train_time = time.time() - epoch_start
+        if device.type == "cuda":
+            writer.add_scalar("charts/peak_memory_gb", torch.cuda.max_memory_allocated(device) / 2**30, epoch)
         # VALIDATION (best of the G starts; single-start greedy beside it), CHECKPOINTS
         val_cost = evaluate(policy, val_set, args.eval_batch_size, num_starts=args.num_starts, amp_dtype=amp_dtype).mean().item()
         val_cost_single = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()

@@ -373,6 +373,8 @@ if __name__ == "__main__":
                 sys.exit(128 + stop_signals[0])
 
         train_time = time.time() - epoch_start
+        if device.type == "cuda":
+            writer.add_scalar("charts/peak_memory_gb", torch.cuda.max_memory_allocated(device) / 2**30, epoch)
         # VALIDATION, CHECKPOINTS
         val_cost = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
         writer.add_scalar("val/cost", val_cost, epoch)

@@ -1,0 +1,123 @@
+"""Training and evaluation throughput of the five scripts at the paper's config, one JSON line per case.
+
+    python -m benchmarks.throughput                                   # 5 scripts x tsp50 tsp100 cvrp50 cvrp100
+    python -m benchmarks.throughput --algos reinforce grpo --envs tsp50 --batches 8
+    python -m benchmarks.throughput --device cuda --dtype fp16 --compile   # on a GPU
+
+Each case runs the real script for `--batches` training batches (one epoch, tiny validation) in a
+subprocess and reads the wall time it logs for every batch (`charts/batch_time_ms`, taken after the
+batch's host syncs); the first `--warmup` batches are dropped and the median of the rest is reported.
+REINFORCE runs with `--bl-warmup-epochs 0`, so its rollout baseline's greedy pass is in every batch.
+Greedy evaluation (instances/s, the scripts' evaluation batch size) and, for REINFORCE, the encoder's
+forward + backward time are measured here on an untrained model (untrained CVRP policies return to
+the depot more often than trained ones, so their evaluation is slower than a trained model's).
+Peak memory: the child's max RSS on the CPU, `torch.cuda.max_memory_allocated` on CUDA.
+"""
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from common import AttentionModel, evaluate, generate, kool_dataset, make_env
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+UPDATES_PER_BATCH = {"reinforce": 1, "pomo": 1, "grpo": 8, "p3o": 8, "ppo": 8}
+
+
+def median_after_warmup(values, warmup):
+    return statistics.median(values[warmup:] if len(values) > warmup else values)
+
+
+def time_script(algo, env_name, opts, run_dir):
+    """(median ms per batch, peak memory MB) of `algo.py` on env_name."""
+    flags = ["--env", env_name, "--batch-size", str(opts.batch_size), "--train-size", str(opts.batch_size * opts.batches),
+             "--epochs", "1", "--val-size", "16", "--test-size", "16", "--n-layers", str(opts.n_layers),
+             "--run-dir", run_dir, "--device", opts.device, "--dtype", opts.dtype] + (["--compile"] if opts.compile else [])
+    if algo == "reinforce":
+        flags += ["--bl-warmup-epochs", "0", "--bl-eval-size", "256"]
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, f"{algo}.py"), *flags], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    output = proc.stdout.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    if status != 0:
+        raise RuntimeError(f"{algo}.py {' '.join(flags)} failed:\n{output}")
+    run_path = os.path.join(run_dir, sorted(os.listdir(run_dir))[-1])
+    events = EventAccumulator(run_path)
+    events.Reload()
+    batch_ms = [e.value for e in events.Scalars("charts/batch_time_ms")]
+    if "charts/peak_memory_gb" in events.Tags()["scalars"]:
+        peak_mb = 1024 * max(e.value for e in events.Scalars("charts/peak_memory_gb"))
+    else:
+        peak_mb = usage.ru_maxrss / 1024  # kilobytes on Linux
+    return median_after_warmup(batch_ms, opts.warmup), peak_mb
+
+
+def time_eval_and_encoder(env_name, opts, device):
+    """(greedy evaluation instances/s, median encoder forward+backward ms at the training batch)."""
+    env = make_env(env_name)
+    torch.manual_seed(0)
+    policy = AttentionModel(env, n_layers=opts.n_layers).to(device)
+    data = kool_dataset(env, "test", opts.eval_size)
+    eval_batch = 1024 if device.type == "cuda" else 128
+    evaluate(policy, {k: v[:eval_batch] for k, v in data.items()}, eval_batch)  # warm-up
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    start = time.perf_counter()
+    evaluate(policy, data, eval_batch)
+    eval_rate = opts.eval_size / (time.perf_counter() - start)
+    policy.train()
+    generator = torch.Generator(device).manual_seed(0)
+    times = []
+    for _ in range(opts.warmup + 3):
+        instance = generate(env, opts.batch_size, device, generator)
+        sync()
+        start = time.perf_counter()
+        policy.encode(instance).nodes.square().mean().backward()
+        sync()
+        times.append(1000 * (time.perf_counter() - start))
+    return eval_rate, median_after_warmup(times, opts.warmup)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--algos", nargs="+", default=list(UPDATES_PER_BATCH), choices=list(UPDATES_PER_BATCH))
+    parser.add_argument("--envs", nargs="+", default=["tsp50", "tsp100", "cvrp50", "cvrp100"])
+    parser.add_argument("--batches", type=int, default=6, help="training batches per case (one epoch)")
+    parser.add_argument("--warmup", type=int, default=2, help="batches dropped before the median")
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--n-layers", type=int, default=6)
+    parser.add_argument("--eval-size", type=int, default=2048)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--dtype", default="auto")
+    parser.add_argument("--compile", action="store_true")
+    opts = parser.parse_args()
+    device = torch.device(opts.device)
+    machine = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+               "torch": torch.__version__, "threads": torch.get_num_threads(), "dtype": opts.dtype,
+               "compile": opts.compile, "batch_size": opts.batch_size, "n_layers": opts.n_layers,
+               "load_avg_1min": round(os.getloadavg()[0], 2)}
+    for env_name in opts.envs:
+        eval_rate, encoder_ms = time_eval_and_encoder(env_name, opts, device)
+        for algo in opts.algos:
+            with tempfile.TemporaryDirectory() as run_dir:
+                batch_ms, peak_mb = time_script(algo, env_name, opts, run_dir)
+            row = {"algo": algo, "env": env_name, "ms_per_batch": round(batch_ms, 1),
+                   "train_instances_per_s": round(1000 * opts.batch_size / batch_ms, 1),
+                   "gradient_updates_per_s": round(1000 * UPDATES_PER_BATCH[algo] / batch_ms, 2),
+                   "greedy_eval_instances_per_s": round(eval_rate, 1), "peak_memory_mb": round(peak_mb),
+                   **machine}
+            if algo == "reinforce":
+                row["encoder_fwd_bwd_ms"] = round(encoder_ms, 1)
+                row["share_outside_encoder"] = round(1 - encoder_ms / batch_ms, 3)
+            print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
