@@ -1,0 +1,154 @@
+"""The non-training scripts: inference modes and gaps, the experiment grid, the report."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+from torch.utils.tensorboard import SummaryWriter
+
+from benchmarks import grid as grid_module
+from benchmarks.evaluate import best_costs, dihedral8, gap_percent
+from benchmarks.report import main as report_main
+from common import AttentionModel, check_tours, generate, make_env, tour_cost
+from helpers import ROOT, TINY, run_in_process
+
+
+@pytest.mark.parametrize("name", ["tsp10", "cvrp10"])
+def test_dihedral8_gives_8_distinct_cost_preserving_instances(name):
+    env = make_env(name)
+    inst = generate(env, 3, "cpu", torch.Generator().manual_seed(0))
+    aug = dihedral8(inst)
+    assert aug["locs"].shape == (24, env.num_nodes, 2)
+    copies = aug["locs"].view(8, 3, env.num_nodes, 2)
+    for i in range(8):
+        for j in range(i):
+            assert not torch.allclose(copies[i], copies[j])
+    assert torch.equal(copies[0], inst["locs"])  # the identity comes first
+    assert 0 <= aug["locs"].min() and aug["locs"].max() <= 1
+    tours = torch.stack([torch.randperm(env.num_loc) + (env.problem == "cvrp") for _ in range(3)])[:, None]  # (3, 1, n)
+    if env.problem == "cvrp":  # a depot return after every customer keeps any order feasible
+        tours = torch.stack([tours, torch.zeros_like(tours)], dim=-1).flatten(-2)
+    check_tours(env, inst, tours)
+    cost = tour_cost(env, inst, tours)
+    for i in range(8):
+        part = {k: v.view(8, 3, *v.shape[1:])[i] for k, v in aug.items()}
+        assert torch.allclose(tour_cost(env, part, tours), cost, atol=1e-5)
+    if env.problem == "cvrp":
+        assert torch.equal(aug["demand"].view(8, 3, -1)[5], inst["demand"])
+
+
+@pytest.mark.parametrize("name", ["tsp10", "cvrp10"])
+def test_inference_modes(name):
+    env = make_env(name)
+    inst = generate(env, 6, "cpu", torch.Generator().manual_seed(1))
+    torch.manual_seed(0)
+    policy = AttentionModel(env, embed_dim=32, n_layers=2, n_heads=4).eval()
+    with torch.no_grad():
+        starts = policy(inst, "greedy", num_traj=env.num_loc, multistart=True).actions
+        single = policy(inst, "greedy").actions
+    multistart = best_costs(policy, inst, "multistart", env.num_loc, 0)
+    assert torch.allclose(multistart, tour_cost(env, inst, starts).min(1).values)
+    assert torch.allclose(best_costs(policy, inst, "greedy", 0, 0), tour_cost(env, inst, single)[:, 0])
+    aug_multistart = best_costs(policy, inst, "aug_multistart", 4, 0)
+    sample = best_costs(policy, inst, "sample", 0, 8)
+    assert aug_multistart.shape == sample.shape == (6,)
+    assert (best_costs(policy, inst, "aug", 0, 0) > 0).all()
+
+
+def test_gap_against_published_and_per_instance_references():
+    gap, against = gap_percent(7.76 * 1.05, "tsp100", 10_000, None)
+    assert gap == pytest.approx(5.0) and against == "Concorde mean 7.76"
+    assert "approximate on 100 of 10000" in gap_percent(8.0, "tsp100", 100, None)[1]
+    gap, against = gap_percent(2.2, "tsp10", 2, torch.tensor([2.0, 2.0, 9.0], dtype=torch.float64))
+    assert gap == pytest.approx(10.0) and against == "per-instance reference"
+
+
+def test_evaluate_script_on_a_checkpoint(tmp_path):
+    _, run_path = run_in_process("pomo.py", tmp_path, "--env", "tsp10", *TINY)
+    reference = tmp_path / "ref.json"
+    reference.write_text(json.dumps({"costs": [1.0] * 64}))
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.evaluate", os.path.join(run_path, "best.pt"), "--test-size",
+                           "64", "--num-samples", "4", "--reference", str(reference), "--json"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    rows = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert [r["mode"] for r in rows] == ["greedy", "multistart", "aug", "aug_multistart", "sample"]
+    assert [r["trajectories"] for r in rows] == [1, 10, 8, 80, 4]
+    for row in rows:
+        assert row["gap_percent"] == pytest.approx(100 * (row["mean_cost"] - 1.0))
+    # The script's greedy equals the training run's test evaluation on the same instances.
+    with open(os.path.join(run_path, "result.json")) as f:
+        assert json.load(f)["test_cost_single"] == pytest.approx(rows[0]["mean_cost"], abs=1e-5)
+
+
+# -- the grid ---------------------------------------------------------------------------------
+
+def test_grid_composition_and_filters():
+    runs = grid_module.grid("paper")
+    assert len(runs) == 44
+    assert sum(r.table == "epoch-matched" and r.epochs == 100 for r in runs) == 40
+    assert {(r.algo, r.env, r.epochs) for r in runs if r.table == "update-matched"} == {
+        ("pomo", "tsp100", 800), ("reinforce", "tsp100", 800), ("pomo", "cvrp100", 800), ("reinforce", "cvrp100", 800)}
+    assert len(grid_module.select(runs, ["algo=grpo,pomo", "env=tsp100"])) == 5  # 2 + 2 seeds, POMO 800
+    assert {r.env for r in grid_module.grid("cpu")} == {"tsp20", "cvrp20"}
+    with pytest.raises(SystemExit, match="--only 'colour=red' is invalid"):
+        grid_module.select(runs, ["colour=red"])
+
+
+def test_grid_skips_finished_runs_and_resumes_interrupted_ones(tmp_path):
+    root = str(tmp_path)
+    done, cut, new = grid_module.grid("cpu")[:3]
+    os.makedirs(os.path.join(grid_module.run_dir(root, done), "tsp20__x__1"))
+    with open(os.path.join(grid_module.run_dir(root, done), "tsp20__x__1", "result.json"), "w") as f:
+        f.write("{}")
+    interrupted = os.path.join(grid_module.run_dir(root, cut), "tsp20__y__2")
+    os.makedirs(interrupted)
+    open(os.path.join(interrupted, "last.pt"), "w").close()
+    assert grid_module.status(root, done)[0] == "done" and grid_module.command(root, done, "cpu") is None
+    assert grid_module.command(root, cut, "cpu")[2:4] == ["--resume", interrupted]
+    fresh = grid_module.command(root, new, "cpu")
+    assert fresh[1].endswith(f"{new.algo}.py") and ["--run-dir", grid_module.run_dir(root, new)] == fresh[-10:-8]
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.grid", "--scale", "cpu", "--root", root, "--dry-run",
+                           "--only", "env=tsp20", "algo=reinforce"], cwd=ROOT, capture_output=True, text=True)
+    lines = proc.stdout.splitlines()
+    assert len(lines) == 3 and "done, skipped" in lines[0] and "--resume" in lines[1] and "--seed 42 --epochs 40" in lines[2]
+
+
+# -- the report -------------------------------------------------------------------------------
+
+def fake_run(root, algo, env, seed, epochs, test_cost, best_epoch, updates_per_epoch, val):
+    path = os.path.join(root, f"{env}__{algo}__s{seed}__e{epochs}", f"{env}__{algo}__{seed}__1")
+    os.makedirs(path)
+    with open(os.path.join(path, "result.json"), "w") as f:
+        json.dump({"env": env, "algorithm": algo, "seed": seed, "best_epoch": best_epoch, "best_val_cost": min(val),
+                   "test_cost": test_cost, "gradient_updates": updates_per_epoch * epochs, "instances": 1,
+                   "wall_time_s": 1.0, "args": {"epochs": epochs}}, f)
+    writer = SummaryWriter(path)
+    for epoch, cost in enumerate(val):
+        writer.add_scalar("val/cost", cost, epoch)
+        writer.add_scalar("val/cost_vs_updates", cost, updates_per_epoch * (epoch + 1))
+    writer.close()
+
+
+def test_report_tables_hold_the_numbers_put_in(tmp_path, monkeypatch):
+    root = str(tmp_path / "grid")
+    fake_run(root, "grpo", "tsp20", 42, 4, 4.0, 3, 80, [5.0, 4.6, 4.3, 4.1])
+    fake_run(root, "grpo", "tsp20", 123, 4, 4.2, 2, 80, [5.2, 4.7, 4.4, 4.5])
+    fake_run(root, "pomo", "tsp20", 42, 4, 4.5, 3, 10, [6.0, 5.0, 4.8, 4.6])
+    fake_run(root, "pomo", "tsp20", 123, 4, 4.7, 3, 10, [6.2, 5.1, 4.9, 4.8])
+    fake_run(root, "reinforce", "tsp20", 42, 4, 5.5, 0, 10, [5.6, 6.0, 7.0, 8.0])
+    fake_run(root, "pomo", "tsp20", 42, 32, 4.05, 30, 10, [5.0] * 32)
+    monkeypatch.setattr(sys, "argv", ["report", root])
+    report_main()
+    report = open(os.path.join(root, "report.md")).read()
+    assert "Table 1: test cost at 4 epochs" in report
+    assert "| grpo | **4.100 ± 0.141** |" in report  # mean and sample std of 4.0 and 4.2, the column's best
+    assert "| pomo | 4.600 ± 0.141 |" in report and "| reinforce | 5.500 (1 seed) |" in report
+    assert "| *Concorde / LKH-3 (Kool et al. 2019)* | 3.84 |" in report
+    assert "| ~8x | pomo | 32 | 4.050 (1 seed) |" in report
+    # POMO made 40 updates in 4 epochs; GRPO's log is closest at 80 updates (epoch 0): 5.0 and 5.2.
+    assert "| ~1x | grpo | matched | 5.100 ± 0.141 (val, epoch 0, 80 updates) |" in report
+    assert "| tsp20 | grpo | 2-3/4 | 4.100 ± 0.141 |" in report and "| tsp20 | reinforce | 0/4 | 5.500 (1 seed) |" in report
