@@ -127,7 +127,7 @@ def main():
             print(json.dumps(row))
         return
     print(f"{opts.checkpoint}: {env.name}, first {opts.test_size} of Kool's test set, gap against {rows[0]['gap_against']}")
-    print(f"| mode | trajectories per instance | mean cost | gap | instances/s |\n|---|---|---|---|---|")
+    print("| mode | trajectories per instance | mean cost | gap | instances/s |\n|---|---|---|---|---|")
     for row in rows:
         print(f"| {row['mode']} | {row['trajectories']} | {row['mean_cost']:.4f} | {row['gap_percent']:.2f}% | "
               f"{row['instances_per_s']:.0f} |")

@@ -123,7 +123,7 @@ def table2(runs, base_epochs, cells):
     for run in runs:
         if run["epochs"] == matched:
             long[run["algorithm"], run["env"]].append(run["test_cost"])
-    lines = [f"### Table 2: gradient-update-matched (test cost; GRPO at low budget: validation cost from its log)", "",
+    lines = ["### Table 2: gradient-update-matched (test cost; GRPO at low budget: validation cost from its log)", "",
              "| updates | method | epochs | " + " | ".join(matched_envs) + " |",
              "|---|---|---|" + "---|" * len(matched_envs)]
     show = lambda values: fmt(values) if values else "–"  # noqa: E731
@@ -148,7 +148,7 @@ def table2(runs, base_epochs, cells):
         epochs = sorted({p[1] for p in picks})
         row.append(f"{fmt([p[0] for p in picks])} (val, epoch {'/'.join(str(x) for x in epochs)}, "
                    f"{int(statistics.mean(p[2] for p in picks))} updates)")
-    lines.append(f"| ~1x | grpo | matched | " + " | ".join(row) + " |")
+    lines.append("| ~1x | grpo | matched | " + " | ".join(row) + " |")
     paper = [e for e in matched_envs if e in PAPER_TABLE2]
     if paper and base_epochs == 100:
         lines += ["", "The paper's Table 2: " + "; ".join(

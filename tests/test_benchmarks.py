@@ -152,3 +152,23 @@ def test_report_tables_hold_the_numbers_put_in(tmp_path, monkeypatch):
     # POMO made 40 updates in 4 epochs; GRPO's log is closest at 80 updates (epoch 0): 5.0 and 5.2.
     assert "| ~1x | grpo | matched | 5.100 ± 0.141 (val, epoch 0, 80 updates) |" in report
     assert "| tsp20 | grpo | 2-3/4 | 4.100 ± 0.141 |" in report and "| tsp20 | reinforce | 0/4 | 5.500 (1 seed) |" in report
+
+
+@pytest.mark.parametrize("env, package", [("tsp10", "elkai"), ("cvrp10", "hygese")])
+def test_reference_solver_writes_a_cache_the_evaluator_reads(tmp_path, env, package):
+    pytest.importorskip(package)  # optional packages, not requirements
+    out = str(tmp_path / "ref.json")
+    for size in (3, 5):  # the second call extends the cache
+        proc = subprocess.run([sys.executable, "-m", "benchmarks.reference_solver", "--env", env, "--size", str(size),
+                               "--out", out, "--time-limit", "0.2"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+    with open(out) as f:
+        costs = json.load(f)["costs"]
+    assert len(costs) == 5
+    # Near-optimal: no worse than the greedy of an untrained policy, and a sane tour length.
+    from common import kool_dataset
+    data = kool_dataset(make_env(env), "test", 5)
+    torch.manual_seed(0)
+    policy = AttentionModel(make_env(env), embed_dim=32, n_layers=1, n_heads=4).eval()
+    untrained = best_costs(policy, data, "greedy", 0, 0)
+    assert (torch.tensor(costs) <= untrained + 1e-4).all()
