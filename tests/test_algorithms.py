@@ -252,3 +252,12 @@ def test_impossible_settings_fail_before_any_work(tmp_path, script, flags, messa
     proc, run_path = run_script(script, tmp_path, "--env", "tsp10", *flags, check=False)
     assert proc.returncode == 2 and message in proc.stderr, proc.stderr
     assert run_path is None  # nothing was written
+
+
+@pytest.mark.parametrize("env", ["tsp10", "cvrp10"])
+def test_pomo_with_every_node_as_a_start(tmp_path, env):
+    # --num-starts N is the original POMO: every node (CVRP: every customer) starts one trajectory.
+    _, run_path = run_in_process("pomo.py", tmp_path, "--env", env, *TINY, "--epochs", "1", "--num-starts", "10")
+    result, scalars, _, _ = read_run(run_path)
+    assert result["args"]["num_starts"] == 10 and result["args"]["epochs"] == 1
+    assert result["gradient_updates"] == 4 and "val/cost_single" in scalars
