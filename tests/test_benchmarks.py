@@ -172,3 +172,17 @@ def test_reference_solver_writes_a_cache_the_evaluator_reads(tmp_path, env, pack
     policy = AttentionModel(make_env(env), embed_dim=32, n_layers=1, n_heads=4).eval()
     untrained = best_costs(policy, data, "greedy", 0, 0)
     assert (torch.tensor(costs) <= untrained + 1e-4).all()
+
+
+def test_report_puts_the_papers_values_beside_ours(tmp_path, monkeypatch):
+    root = str(tmp_path / "grid")
+    fake_run(root, "grpo", "tsp50", 42, 100, 5.90, 99, 3128, [6.0, 5.9])
+    fake_run(root, "grpo", "tsp50", 123, 100, 5.92, 98, 3128, [6.1, 5.95])
+    fake_run(root, "pomo", "tsp100", 42, 100, 8.50, 97, 391, [9.0, 8.6])
+    monkeypatch.setattr(sys, "argv", ["report", root])
+    report_main()
+    report = open(os.path.join(root, "report.md")).read()
+    assert "| method | tsp50 paper | tsp50 ours - paper | tsp100 paper | tsp100 ours - paper |" in report
+    assert "| grpo | 5.81 ± 0.00 | +0.100 | 8.20 ± 0.07 | – |" in report  # mean(5.90, 5.92) - 5.81
+    assert "| pomo | 5.90 ± 0.00 | – | 8.48 ± 0.01 | +0.020 |" in report
+    assert "The paper's Table 3 (TSP-100)" in report
