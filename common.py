@@ -385,6 +385,7 @@ class AttentionModel(nn.Module):
         max_steps = env.num_loc if env.problem == "tsp" else 2 * env.num_loc
         actions, log_likelihood, entropy = [], 0.0, []
         done_check_every = 1 if device.type == "cpu" else 8
+        at_start, after_start = torch.ones_like(state.done), torch.zeros_like(state.done)  # (B, M), made once
         for t in range(max_steps):
             if multistart and t == 0:
                 start = torch.arange(num_traj, device=device) + (env.problem == "cvrp")
@@ -392,7 +393,7 @@ class AttentionModel(nn.Module):
                 log_p_action = step_entropy = torch.zeros(batch, num_traj, device=device)
             else:
                 logp = self.log_probs(cache, state.first, state.last, state.used,
-                                      torch.full_like(state.done, t == 0), state.feasible, temperature)
+                                      at_start if t == 0 else after_start, state.feasible, temperature)
                 if decode_type == "greedy":
                     action = logp.argmax(-1)  # (B, M)
                 else:

@@ -295,19 +295,20 @@ if __name__ == "__main__":
             # OLD LOG-LIKELIHOODS: score each minibatch (whole groups) before any update, with the
             # composition its updates will use, so batch-norm statistics match (ratio exactly 1).
             minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)
+            mb_instances = [index_instances(instance, mb) for mb in minibatches]  # gathered once for K epochs
             old_log_likelihood = torch.empty_like(cost)  # (B, G)
             with torch.no_grad(), autocast():
-                for mb in minibatches:
-                    old_log_likelihood[mb] = policy(index_instances(instance, mb), actions=actions[mb],
+                for mb, mb_instance in zip(minibatches, mb_instances):
+                    old_log_likelihood[mb] = policy(mb_instance, actions=actions[mb],
                                                     temperature=temperature).log_likelihood  # (b, G)
 
             # UPDATE: K inner epochs over the same minibatches, in a fresh order each time
             stats = defaultdict(list)
             for update_epoch in range(args.update_epochs):
                 for j in torch.randperm(args.num_minibatches).tolist():
-                    mb = minibatches[j]
+                    mb, mb_instance = minibatches[j], mb_instances[j]
                     with autocast():
-                        out = policy(index_instances(instance, mb), actions=actions[mb], temperature=temperature)
+                        out = policy(mb_instance, actions=actions[mb], temperature=temperature)
                     loss, approx_kl, clipfrac = grpo_loss(out.log_likelihood, old_log_likelihood[mb], advantage[mb],
                                                           args.clip_coef)
                     optimizer.zero_grad(set_to_none=True)

@@ -308,11 +308,12 @@ if __name__ == "__main__":
             # OLD LOG-LIKELIHOODS AND VALUES: score each minibatch before any update, with the
             # composition its updates will use, so batch-norm statistics match (ratio exactly 1).
             minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)
+            mb_instances = [index_instances(instance, mb) for mb in minibatches]  # gathered once for K epochs
             old_log_likelihood, old_value = torch.empty_like(cost), torch.empty_like(cost)  # (B,), (B,)
             with torch.no_grad(), autocast():
-                for mb in minibatches:
-                    old_log_likelihood[mb] = policy(index_instances(instance, mb), actions=actions[mb]).log_likelihood[:, 0]
-                    old_value[mb] = critic(index_instances(instance, mb))  # (b,)
+                for mb, mb_instance in zip(minibatches, mb_instances):
+                    old_log_likelihood[mb] = policy(mb_instance, actions=actions[mb]).log_likelihood[:, 0]
+                    old_value[mb] = critic(mb_instance)  # (b,)
 
             # ADVANTAGES over the full batch, before minibatching
             advantage = ppo_advantage(cost, old_value)  # (B,)
@@ -321,10 +322,10 @@ if __name__ == "__main__":
             stats = defaultdict(list)
             for update_epoch in range(args.update_epochs):
                 for j in torch.randperm(args.num_minibatches).tolist():
-                    mb = minibatches[j]
+                    mb, mb_instance = minibatches[j], mb_instances[j]
                     with autocast():
-                        out = policy(index_instances(instance, mb), actions=actions[mb])
-                        value = critic(index_instances(instance, mb))  # (b,)
+                        out = policy(mb_instance, actions=actions[mb])
+                        value = critic(mb_instance)  # (b,)
                     loss, policy_loss, value_loss, approx_kl, clipfrac = ppo_loss(
                         out.log_likelihood[:, 0], old_log_likelihood[mb], advantage[mb], value, cost[mb],
                         out.entropy[:, 0], args.clip_coef, args.vf_coef, args.ent_coef)
