@@ -253,33 +253,43 @@ class EncoderLayer(nn.Module):
         self.qkv = nn.Linear(dim, 3 * dim, bias=False)
         self.out = nn.Linear(dim, dim, bias=False)
         self.norm1 = Normalization(dim, normalization)
-        self.ff = nn.Sequential(nn.Linear(dim, ff_hidden), nn.ReLU(), nn.Linear(ff_hidden, dim))
+        self.ff = nn.Sequential(nn.Linear(dim, ff_hidden), nn.ReLU(inplace=True), nn.Linear(ff_hidden, dim))
         self.norm2 = Normalization(dim, normalization)
 
     def forward(self, x):  # (B, n, D)
         batch, n, dim = x.shape
-        q, k, v = self.qkv(x).view(batch, n, 3, self.n_heads, -1).permute(2, 0, 3, 1, 4)  # 3 x (B, H, n, d)
+        # The linear layers run on the (B*n, D) token matrix, so their outputs are plain tensors
+        # and not views: the in-place ReLU and residual adds below then cost autograd nothing
+        # (a linear's backward does not need its output; in place on a view, it would add copies).
+        # In place, no fresh activation is allocated: on a CPU each costs page faults, and this
+        # saved ~20% of the encoder's no-grad time at batch 128.
+        tokens = x.reshape(batch * n, dim)  # (B*n, D)
+        q, k, v = self.qkv(tokens).view(batch, n, 3, self.n_heads, -1).permute(2, 0, 3, 1, 4)  # 3 x (B, H, n, d)
         heads = F.scaled_dot_product_attention(q, k, v)  # (B, H, n, d)
-        x = self.norm1(x + self.out(heads.transpose(1, 2).reshape(batch, n, dim)))
-        return self.norm2(x + self.ff(x))
+        x = self.norm1(self.out(heads.transpose(1, 2).reshape(batch * n, dim)).add_(tokens).view(batch, n, dim))
+        tokens = x.reshape(batch * n, dim)  # (B*n, D)
+        return self.norm2(self.ff(tokens).add_(tokens).view(batch, n, dim))
 
 
 class Cache(NamedTuple):
-    """Per-instance decoder tensors, computed once from the node embeddings."""
+    """Per-instance decoder tensors, computed once from the node embeddings. The keys are stored
+    pre-scaled, the glimpse keys transposed, so a decoding step needs no copy of them."""
     nodes: torch.Tensor  # (B, n, D) node embeddings
     graph: torch.Tensor  # (B, 1, D) projected graph embedding (fixed context)
-    glimpse_key: torch.Tensor  # (B, H, n, D/H)
+    first_context: Optional[torch.Tensor]  # (B, n, D) TSP: each node's share of the step query as first node
+    last_context: torch.Tensor  # (B, n, D) each node's share of the step query as the current node
+    glimpse_key: torch.Tensor  # (B, H, D/H, n) transposed, times 1/sqrt(D/H)
     glimpse_val: torch.Tensor  # (B, H, n, D/H)
-    logit_key: torch.Tensor  # (B, n, D)
+    logit_key: torch.Tensor  # (B, n, D) times 1/sqrt(D)
 
     def detach(self) -> "Cache":
-        return Cache(*(t.detach() for t in self))
+        return Cache(*(None if t is None else t.detach() for t in self))
 
 
 class Decoded(NamedTuple):
     actions: torch.Tensor  # (B, M, T) long
-    log_likelihood: torch.Tensor  # (B, M) float32, sum of log-probs of the chosen actions
-    entropy: torch.Tensor  # (B, M, T) float32, entropy of each step's distribution
+    log_likelihood: Optional[torch.Tensor]  # (B, M) float32, sum of log-probs of the chosen actions
+    entropy: Optional[torch.Tensor]  # (B, M, T) float32, entropy of each step's distribution
 
 
 class Encoder(nn.Module):
@@ -337,42 +347,83 @@ class AttentionModel(nn.Module):
         glimpse_key, glimpse_val, logit_key = self.project_nodes(x).chunk(3, dim=-1)  # 3 x (B, n, D)
         split_heads = lambda t: t.view(batch, n, self.n_heads, -1).transpose(1, 2)  # noqa: E731 (B, H, n, D/H)
         graph = self.project_graph(x.mean(1, keepdim=True))  # (B, 1, D)
-        return Cache(x, graph, split_heads(glimpse_key), split_heads(glimpse_val), logit_key.contiguous())
+        # The step query is linear in the context's node embeddings: project every node once here,
+        # and a decoding step gathers rows instead of multiplying a (B, M, 2D) context each step.
+        weight = self.project_step.weight  # (D, context_dim)
+        if self.env.problem == "tsp":  # context [first, last]
+            first_context, last_context = F.linear(x, weight[:, :dim]), F.linear(x, weight[:, dim:])  # 2 x (B, n, D)
+        else:  # context [last, remaining capacity]; the capacity column is applied per step
+            first_context, last_context = None, F.linear(x, weight[:, :dim])  # (B, n, D)
+        head_dim = dim // self.n_heads
+        # Contiguous, so that each step's matmul needs no copy of the keys.
+        return Cache(x, graph, first_context, last_context,
+                     (split_heads(glimpse_key).transpose(2, 3) / math.sqrt(head_dim)).contiguous(),  # (B, H, D/H, n)
+                     split_heads(glimpse_val).contiguous(),  # (B, H, n, D/H)
+                     logit_key / math.sqrt(dim))  # (B, n, D)
 
     # -- one decoding step for any number M of queries per instance ----------------------------
-    def log_probs(self, cache: Cache, first, last, used, at_start, feasible, temperature: float = 1.0):
-        """Log-probs over nodes, float32 (B, M, n). All tensors are per query: first/last/used/
-        at_start (B, M), feasible (B, M, n). M may be G trajectories (step loop) or G*T steps."""
-        nodes = cache.nodes
-        gather = lambda idx: nodes.gather(1, idx[..., None].expand(-1, -1, nodes.shape[-1]))  # noqa: E731 (B, M, D)
+    def logits(self, cache: Cache, first, last, used, at_start, feasible, fused: bool = False):
+        """Masked, tanh-clipped logits over nodes, float32 (B, M, n); infeasible nodes are -inf.
+        All tensors are per query: first/last/used (B, M), at_start (B, M) or None (no query is at
+        the first step), feasible (B, M, n). M may be G trajectories (step loop) or G*T steps
+        (scoring, fused=True: the fused attention kernel)."""
+        batch, n, dim = cache.nodes.shape
+        row_offset = torch.arange(0, batch * n, n, device=last.device)[:, None]  # (B, 1)
+
+        def pick(table, idx):  # rows idx (B, M) of table (B, n, D) -> (B, M, D)
+            # A flat index_select: several times faster than gather with an expanded index on a CPU.
+            return table.reshape(batch * n, dim).index_select(0, (idx + row_offset).view(-1)).view(*idx.shape, dim)
+
         if self.env.problem == "tsp":
-            context = torch.cat([gather(first), gather(last)], dim=-1)  # (B, M, 2D)
-            context = torch.where(at_start[..., None], self.placeholder.to(context.dtype), context)
-        else:
-            context = torch.cat([gather(last), (1.0 - used)[..., None].to(nodes.dtype)], dim=-1)  # (B, M, D+1)
-        query = cache.graph + self.project_step(context)  # (B, M, D)
-        batch, num_q, dim = query.shape
+            step = pick(cache.first_context, first) + pick(cache.last_context, last)  # (B, M, D)
+            if at_start is not None:  # (first, last) do not exist yet: the learned placeholder
+                step = torch.where(at_start[..., None], self.project_step(self.placeholder).to(step.dtype), step)
+        else:  # last node and remaining capacity
+            capacity_weight = self.project_step.weight[:, -1].to(cache.nodes.dtype)  # (D,)
+            step = pick(cache.last_context, last) + (1.0 - used)[..., None].to(cache.nodes.dtype) * capacity_weight
+        query = cache.graph + step  # (B, M, D)
+        num_q = query.shape[1]
         query = query.view(batch, num_q, self.n_heads, -1).transpose(1, 2)  # (B, H, M, D/H)
-        # Glimpse: multi-head attention of the context over the feasible nodes only.
-        glimpse = F.scaled_dot_product_attention(query, cache.glimpse_key, cache.glimpse_val,
-                                                 attn_mask=feasible[:, None])  # (B, H, M, D/H)
+        # The one place the feasibility mask becomes -inf, shared by the glimpse and the logits.
+        mask = torch.where(feasible, 0.0, float("-inf"))  # (B, M, n) float32
+        # Glimpse: multi-head attention of the query over the feasible nodes only. The step loop
+        # (a few queries per head) runs two matmuls against the pre-transposed keys: on a CPU
+        # they beat the fused kernel (0.20 ms vs 0.40 ms per step at B=128, n=50). Scoring (M*T
+        # queries) takes the fused kernel, which does not store the (B, H, M*T, n) attention
+        # weights for the backward pass: with two matmuls there, a tsp100 batch of 256 x 4 took
+        # 5.8 s instead of 3.1 s (encoder and scoring, forward and backward).
+        attn_mask = mask[:, None].to(query.dtype)  # (B, 1, M, n)
+        if fused:
+            key = cache.glimpse_key.transpose(2, 3).contiguous()  # (B, H, n, D/H), the layout the kernel needs
+            glimpse = F.scaled_dot_product_attention(query, key, cache.glimpse_val, attn_mask=attn_mask,
+                                                     scale=1.0)  # (B, H, M, D/H), keys pre-scaled
+        else:
+            compat = torch.matmul(query, cache.glimpse_key) + attn_mask  # (B, H, M, n)
+            glimpse = torch.matmul(torch.softmax(compat, dim=-1).to(query.dtype), cache.glimpse_val)  # (B, H, M, D/H)
         glimpse = self.project_out(glimpse.transpose(1, 2).reshape(batch, num_q, dim))  # (B, M, D)
         # Single-head logits in float32 even under autocast: tanh clipping and log-softmax are
         # where fp16 loses the small probability differences the policy gradient lives on.
-        logits = torch.matmul(glimpse.float(), cache.logit_key.float().transpose(1, 2)) / math.sqrt(dim)  # (B, M, n)
-        logits = self.tanh_clipping * torch.tanh(logits)
-        logits = logits.masked_fill(~feasible, float("-inf"))  # the one place the mask becomes -inf
-        return torch.log_softmax(logits / temperature, dim=-1)
+        logits = torch.matmul(glimpse.float(), cache.logit_key.float().transpose(1, 2))  # (B, M, n)
+        return self.tanh_clipping * torch.tanh(logits) + mask
+
+    def log_probs(self, cache: Cache, first, last, used, at_start, feasible, temperature: float = 1.0,
+                  fused: bool = False):
+        """Log-probs over nodes at `temperature`, float32 (B, M, n); arguments as in `logits`."""
+        logits = self.logits(cache, first, last, used, at_start, feasible, fused)
+        return torch.log_softmax(logits / temperature if temperature != 1.0 else logits, dim=-1)
 
     # -- step-by-step decoding -------------------------------------------------------------------
     def decode(self, instance: dict, cache: Cache, decode_type: str = "sample", num_traj: int = 1,
-               multistart: bool = False, temperature: float = 1.0) -> Decoded:
+               multistart: bool = False, temperature: float = 1.0, need_log_likelihood: bool = True) -> Decoded:
         """Build M = num_traj solutions per instance with the step loop.
 
         decode_type "sample" draws from the policy at `temperature`, "greedy" takes the argmax.
         multistart: trajectory m starts at a forced node (TSP: node m; CVRP: customer m + 1); the
         forced first step has log-prob 0. Since nodes are i.i.d., the first M nodes are as random
         a choice of distinct starts as any.
+        need_log_likelihood=False returns only the actions (log_likelihood and entropy are None)
+        and skips the per-step log-softmax and entropy: for greedy evaluation, and for sampling
+        under no_grad before `score` computes them with gradients.
         """
         if decode_type not in ("sample", "greedy"):
             raise ValueError(f"unknown decode_type {decode_type!r}: expected 'sample' or 'greedy'")
@@ -385,31 +436,39 @@ class AttentionModel(nn.Module):
         max_steps = env.num_loc if env.problem == "tsp" else 2 * env.num_loc
         actions, log_likelihood, entropy = [], 0.0, []
         done_check_every = 1 if device.type == "cpu" else 8
-        at_start, after_start = torch.ones_like(state.done), torch.zeros_like(state.done)  # (B, M), made once
         for t in range(max_steps):
             if multistart and t == 0:
                 start = torch.arange(num_traj, device=device) + (env.problem == "cvrp")
                 action = start.expand(batch, num_traj)  # (B, M)
                 log_p_action = step_entropy = torch.zeros(batch, num_traj, device=device)
             else:
-                logp = self.log_probs(cache, state.first, state.last, state.used,
-                                      at_start if t == 0 else after_start, state.feasible, temperature)
+                # At t == 0 every query is at the start: at_start None would mean none is.
+                at_start = torch.ones_like(state.done) if t == 0 else None  # (B, M)
+                logits = self.logits(cache, state.first, state.last, state.used, at_start, state.feasible)
+                if temperature != 1.0:
+                    logits = logits / temperature
                 if decode_type == "greedy":
-                    action = logp.argmax(-1)  # (B, M)
+                    action = logits.argmax(-1)  # (B, M), the same argmax as the log-probs'
                 else:
-                    # Gumbel-max sampling: argmax(logp - log E), E ~ Exp(1); no host sync.
-                    action = (logp - torch.empty_like(logp).exponential_().log()).argmax(-1)  # (B, M)
-                log_p_action = logp.gather(-1, action[..., None]).squeeze(-1)  # (B, M)
-                step_entropy = -(logp.exp() * logp.masked_fill(~state.feasible, 0.0)).sum(-1)  # (B, M)
+                    # Gumbel-max sampling: argmax(logits - log E), E ~ Exp(1); needs no
+                    # normalisation and no host sync.
+                    action = (logits - torch.empty_like(logits).exponential_().log()).argmax(-1)  # (B, M)
+                if need_log_likelihood:
+                    logp = torch.log_softmax(logits, dim=-1)  # (B, M, n)
+                    log_p_action = logp.gather(-1, action[..., None]).squeeze(-1)  # (B, M)
+                    step_entropy = -(logp.exp() * logp.masked_fill(~state.feasible, 0.0)).sum(-1)  # (B, M)
             state = step_state(env, instance, state, action)
             actions.append(action)
-            log_likelihood = log_likelihood + log_p_action
-            entropy.append(step_entropy)
+            if need_log_likelihood:
+                log_likelihood = log_likelihood + log_p_action
+                entropy.append(step_entropy)
             # The CVRP done check syncs with the device: test it only once a finish is possible and,
             # on a GPU, every 8th step (idle depot steps after the finish cost nothing but time).
             if env.problem == "cvrp" and t >= env.num_loc and (t - env.num_loc) % done_check_every == 0:
                 if bool(state.done.all()):
                     break
+        if not need_log_likelihood:
+            return Decoded(torch.stack(actions, -1), None, None)
         return Decoded(torch.stack(actions, -1), log_likelihood, torch.stack(entropy, -1))
 
     # -- parallel scoring of given actions ------------------------------------------------------
@@ -433,7 +492,7 @@ class AttentionModel(nn.Module):
         at_start[:, :, 0] = True
         flat = lambda x: x.reshape(batch, num_traj * steps, *x.shape[3:])  # noqa: E731 (B, M*T[, n])
         logp = self.log_probs(cache, flat(first), flat(last), flat(used), flat(at_start), flat(feasible),
-                              temperature).view(batch, num_traj, steps, -1)  # (B, M, T, n)
+                              temperature, fused=True).view(batch, num_traj, steps, -1)  # (B, M, T, n)
         log_p_actions = logp.gather(-1, actions[..., None]).squeeze(-1)  # (B, M, T)
         entropy = -(logp.exp() * logp.masked_fill(~feasible, 0.0)).sum(-1)  # (B, M, T)
         if multistart:  # the forced first step is not the policy's choice
@@ -441,11 +500,13 @@ class AttentionModel(nn.Module):
         return log_p_actions.sum(-1), entropy
 
     def forward(self, instance: dict, decode_type: str = "sample", num_traj: int = 1,
-                multistart: bool = False, temperature: float = 1.0, actions=None) -> Decoded:
+                multistart: bool = False, temperature: float = 1.0, actions=None,
+                need_log_likelihood: bool = True) -> Decoded:
         """Encode, then decode (actions=None) or score the given actions (B, M, T)."""
         cache = self.encode(instance)
         if actions is None:
-            return self.decode(instance, cache, decode_type, num_traj, multistart, temperature)
+            return self.decode(instance, cache, decode_type, num_traj, multistart, temperature,
+                               need_log_likelihood)
         log_likelihood, entropy = self.score(instance, cache, actions, multistart, temperature)
         return Decoded(actions, log_likelihood, entropy)
 
@@ -470,7 +531,8 @@ def evaluate(policy: AttentionModel, instances: dict, batch_size: int = 1024, de
         for begin in range(0, instances["locs"].shape[0], batch_size):
             batch = instances_to(index_instances(instances, slice(begin, begin + batch_size)), device)
             with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                out = policy(batch, "greedy", num_traj=max(num_starts, 1), multistart=num_starts > 0)
+                out = policy(batch, "greedy", num_traj=max(num_starts, 1), multistart=num_starts > 0,
+                             need_log_likelihood=False)
             check_tours(env, batch, out.actions)
             costs.append(tour_cost(env, batch, out.actions).min(dim=1).values.cpu())  # (B,) best start
     finally:

@@ -286,7 +286,8 @@ if __name__ == "__main__":
             # ROLLOUT: G samples per instance at temperature T, without gradients. The G trajectories
             # of an instance query one copy of its cached keys.
             with torch.no_grad(), autocast():
-                actions = policy(instance, "sample", args.group_size, temperature=temperature).actions  # (B, G, T)
+                actions = policy(instance, "sample", args.group_size, temperature=temperature,
+                                 need_log_likelihood=False).actions  # (B, G, T)
             cost = tour_cost(env, instance, actions)  # (B, G)
 
             # ADVANTAGES over the full batch, before minibatching

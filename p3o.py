@@ -277,7 +277,8 @@ if __name__ == "__main__":
             # ROLLOUT: a pair of samples per instance at temperature T, without gradients. Both
             # trajectories of an instance query one copy of its cached keys.
             with torch.no_grad(), autocast():
-                actions = policy(instance, "sample", 2, temperature=temperature).actions  # (B, 2, T)
+                actions = policy(instance, "sample", 2, temperature=temperature,
+                                 need_log_likelihood=False).actions  # (B, 2, T)
             cost = tour_cost(env, instance, actions)  # (B, 2)
 
             # ADVANTAGES over the full batch, before minibatching

@@ -228,7 +228,8 @@ if __name__ == "__main__":
             with autocast():
                 cache = policy.encode(instance)
                 with torch.no_grad():
-                    actions = policy.decode(instance, cache.detach(), "sample", args.num_starts, multistart=True).actions  # (B, G, T)
+                    actions = policy.decode(instance, cache.detach(), "sample", args.num_starts, multistart=True,
+                                            need_log_likelihood=False).actions  # (B, G, T)
                 log_likelihood, entropy = policy.score(instance, cache, actions, multistart=True)  # (B, G), (B, G, T)
             cost = tour_cost(env, instance, actions)  # (B, G)
 

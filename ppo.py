@@ -302,7 +302,7 @@ if __name__ == "__main__":
 
             # ROLLOUT: one sample per instance at T = 1, without gradients
             with torch.no_grad(), autocast():
-                actions = policy(instance, "sample").actions  # (B, 1, T)
+                actions = policy(instance, "sample", need_log_likelihood=False).actions  # (B, 1, T)
             cost = tour_cost(env, instance, actions)[:, 0]  # (B,)
 
             # OLD LOG-LIKELIHOODS AND VALUES: score each minibatch before any update, with the

@@ -167,7 +167,7 @@ class RolloutBaseline:
             self.ema = ema = exponential_baseline(self.ema, cost.mean(), self.args.bl_ema_beta)
         if alpha > 0.0:
             with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.amp_dtype is not None):
-                actions = self.policy(instance, "greedy").actions  # (B, 1, T)
+                actions = self.policy(instance, "greedy", need_log_likelihood=False).actions  # (B, 1, T)
             rollout = tour_cost(self.env, instance, actions)[:, 0]  # (B,)
         return alpha * rollout + (1.0 - alpha) * ema
 
@@ -311,7 +311,8 @@ if __name__ == "__main__":
             with autocast():
                 cache = policy.encode(instance)
                 with torch.no_grad():
-                    actions = policy.decode(instance, cache.detach(), "sample").actions  # (B, 1, T)
+                    actions = policy.decode(instance, cache.detach(), "sample",
+                                            need_log_likelihood=False).actions  # (B, 1, T)
                 log_likelihood, entropy = policy.score(instance, cache, actions)  # (B, 1), (B, 1, T)
             cost = tour_cost(env, instance, actions)[:, 0]  # (B,)
 

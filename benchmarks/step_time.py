@@ -37,7 +37,7 @@ def main():
         cache = policy.encode(instance)
         t1 = time.perf_counter()
         with torch.no_grad():
-            actions = policy.decode(instance, cache.detach()).actions
+            actions = policy.decode(instance, cache.detach(), need_log_likelihood=False).actions
         t2 = time.perf_counter()
         log_likelihood, _ = policy.score(instance, cache, actions)
         t3 = time.perf_counter()
@@ -48,7 +48,7 @@ def main():
         optimizer.step()
         t4 = time.perf_counter()
         with torch.no_grad():
-            tour_cost(env, instance, frozen(instance, "greedy").actions)
+            tour_cost(env, instance, frozen(instance, "greedy", need_log_likelihood=False).actions)
         t5 = time.perf_counter()
         if repeat > 0:  # the first batch warms up the allocator and kernels
             for key, value in zip(parts, [t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t5 - t0]):

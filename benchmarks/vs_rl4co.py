@@ -19,7 +19,8 @@ batch time over all rounds is reported.
   whole epoch's data up front (`wrap_dataset`, greedy); that pass is timed separately and added per
   batch to its (warm-up epoch) training step.
 - Greedy evaluation: ours `common.evaluate` (which also checks every tour), RL4CO's policy with
-  `decode_type="greedy"`, both at the same batch size on untrained models.
+  `decode_type="greedy"` (under inference_mode), both at the same batch size on untrained models,
+  alternating for max(rounds, 3) passes over `--eval-size` instances; median rates.
 Also printed: GRPO's batch time over our REINFORCE's, and the share of our REINFORCE batch spent
 outside the encoder's forward and backward pass (the part an implementation can still remove).
 """
@@ -122,28 +123,35 @@ def theirs(algo, env_name, opts):
 
 
 def greedy_rates(env_name, opts, eval_batch_size):
-    """Greedy evaluation instances/s: (ours, RL4CO's), same batch size, untrained models."""
+    """Greedy evaluation instances/s: (ours, RL4CO's), same batch size, untrained models; the two
+    alternate for `--rounds` passes over `--eval-size` instances and the median rates are returned."""
     from rl4co.models import AttentionModelPolicy
 
     env = make_env(env_name)
     policy = AttentionModel(env).eval()
     data = kool_dataset(env, "test", opts.eval_size)
-    evaluate(policy, {k: v[:eval_batch_size] for k, v in data.items()}, eval_batch_size)  # warm-up
-    start = time.perf_counter()
-    evaluate(policy, data, eval_batch_size)
-    our_rate = opts.eval_size / (time.perf_counter() - start)
-
     _, rl4co_env = rl4co_model("pomo", env_name, opts)
     their_policy = AttentionModelPolicy(env_name=rl4co_env.name, num_encoder_layers=6).eval()
     batches = [rl4co_env.reset(rl4co_env.generator(batch_size=[eval_batch_size]))
-               for _ in range(opts.eval_size // eval_batch_size + 1)]
+               for _ in range(-(-opts.eval_size // eval_batch_size))]
+
+    def theirs_pass():
+        with torch.inference_mode():
+            for td in batches:
+                their_policy(td.clone(), rl4co_env, phase="test", decode_type="greedy")
+
+    evaluate(policy, {k: v[:eval_batch_size] for k, v in data.items()}, eval_batch_size)  # warm-up
     with torch.inference_mode():
         their_policy(batches[0].clone(), rl4co_env, phase="test", decode_type="greedy")  # warm-up
+    ours_rates, theirs_rates = [], []
+    for _ in range(max(opts.rounds, 3)):
         start = time.perf_counter()
-        for td in batches[1:]:
-            their_policy(td, rl4co_env, phase="test", decode_type="greedy")
-    their_rate = eval_batch_size * (len(batches) - 1) / (time.perf_counter() - start)
-    return our_rate, their_rate
+        evaluate(policy, data, eval_batch_size)
+        ours_rates.append(opts.eval_size / (time.perf_counter() - start))
+        start = time.perf_counter()
+        theirs_pass()
+        theirs_rates.append(eval_batch_size * len(batches) / (time.perf_counter() - start))
+    return statistics.median(ours_rates), statistics.median(theirs_rates)
 
 
 def encoder_seconds(env_name, opts):

@@ -188,6 +188,67 @@ def test_scored_log_likelihood_equals_sampled(name, num_traj, multistart, temper
     assert torch.allclose(again.log_likelihood, out.log_likelihood, atol=1e-4)
 
 
+def reference_step_log_probs(policy, inst, first, last, used, at_start, feasible):
+    """Kool et al.'s decoding step written out from the definition, without the cache's shortcuts
+    (pre-projected context rows, pre-scaled and transposed keys): context vector -> projection ->
+    multi-head glimpse -> tanh-clipped single-head logits -> log-softmax. Per query: (B, M[, n])."""
+    nodes = policy.encoder(inst)  # (B, n, D)
+    batch_size, n, dim = nodes.shape
+    heads = policy.n_heads
+    rows = lambda idx: torch.stack([nodes[b, idx[b]] for b in range(batch_size)])  # noqa: E731 (B, M, D)
+    if policy.env.problem == "tsp":
+        context = torch.cat([rows(first), rows(last)], -1)  # (B, M, 2D)
+        context = torch.where(at_start[..., None], policy.placeholder, context)
+    else:
+        context = torch.cat([rows(last), (1 - used)[..., None]], -1)  # (B, M, D + 1)
+    query = policy.project_graph(nodes.mean(1, keepdim=True)) + policy.project_step(context)  # (B, M, D)
+    key, value, logit_key = policy.project_nodes(nodes).chunk(3, -1)  # (B, n, D)
+    split = lambda t: t.view(batch_size, -1, heads, dim // heads).transpose(1, 2)  # noqa: E731 (B, H, *, D/H)
+    compat = split(query) @ split(key).transpose(-1, -2) / math.sqrt(dim // heads)  # (B, H, M, n)
+    attn = compat.masked_fill(~feasible[:, None], float("-inf")).softmax(-1)
+    glimpse = policy.project_out((attn @ split(value)).transpose(1, 2).reshape(batch_size, -1, dim))  # (B, M, D)
+    logits = 10.0 * torch.tanh(glimpse @ logit_key.transpose(1, 2) / math.sqrt(dim))  # (B, M, n)
+    return logits.masked_fill(~feasible, float("-inf")).log_softmax(-1)
+
+
+@pytest.mark.parametrize("name", ["tsp10", "cvrp10"])
+def test_decoding_step_matches_the_textbook_attention_model(name):
+    env, inst = batch(name, 6)
+    policy = small_policy(env).eval()
+    with torch.no_grad():
+        # A sampled trajectory's states supply realistic (first, last, used, mask) queries.
+        actions = policy(inst, "sample", num_traj=3, need_log_likelihood=False).actions  # (B, 3, T)
+        state = init_state(env, inst, 3)
+        for t in range(actions.shape[-1] - 1):
+            at_start = torch.full_like(state.done, t == 0)  # (B, 3)
+            expected = reference_step_log_probs(policy, inst, state.first, state.last, state.used, at_start,
+                                                state.feasible)
+            got = policy.log_probs(policy.encode(inst), state.first, state.last, state.used, at_start,
+                                   state.feasible)
+            assert torch.equal(got.isinf(), expected.isinf())
+            finite = expected.isfinite()
+            assert torch.allclose(got[finite], expected[finite], atol=1e-5), t
+            state = step_state(env, inst, state, actions[..., t])
+
+
+@pytest.mark.parametrize("name", ["tsp10", "cvrp10"])
+@pytest.mark.parametrize("decode_type, num_traj, multistart, temperature",
+                         [("greedy", 1, False, 1.0), ("greedy", 4, True, 1.0), ("sample", 4, False, 1.0),
+                          ("sample", 3, True, 2.0)])
+def test_decoding_without_log_likelihood_takes_the_same_actions(name, decode_type, num_traj, multistart,
+                                                                temperature):
+    env, inst = batch(name, 8)
+    policy = small_policy(env)
+    with torch.no_grad():
+        torch.manual_seed(3)
+        full = policy(inst, decode_type, num_traj, multistart, temperature)
+        torch.manual_seed(3)
+        lean = policy(inst, decode_type, num_traj, multistart, temperature, need_log_likelihood=False)
+    assert torch.equal(lean.actions, full.actions)
+    assert lean.log_likelihood is None and lean.entropy is None
+    assert full.log_likelihood.shape == (8, num_traj)
+
+
 def test_finished_cvrp_trajectories_idle_at_the_depot_with_log_prob_zero():
     env, inst = batch("cvrp10", 16)
     policy = small_policy(env)
