@@ -280,7 +280,7 @@ class Cache(NamedTuple):
     last_context: torch.Tensor  # (B, n, D) each node's share of the step query as the current node
     glimpse_key: torch.Tensor  # (B, H, D/H, n) transposed, times 1/sqrt(D/H)
     glimpse_val: torch.Tensor  # (B, H, n, D/H)
-    logit_key: torch.Tensor  # (B, n, D) times 1/sqrt(D)
+    logit_key: torch.Tensor  # (B, n, D) float32, times 1/sqrt(D)
 
     def detach(self) -> "Cache":
         return Cache(*(None if t is None else t.detach() for t in self))
@@ -359,7 +359,7 @@ class AttentionModel(nn.Module):
         return Cache(x, graph, first_context, last_context,
                      (split_heads(glimpse_key).transpose(2, 3) / math.sqrt(head_dim)).contiguous(),  # (B, H, D/H, n)
                      split_heads(glimpse_val).contiguous(),  # (B, H, n, D/H)
-                     logit_key / math.sqrt(dim))  # (B, n, D)
+                     logit_key.float() / math.sqrt(dim))  # (B, n, D) float32, see logits()
 
     # -- one decoding step for any number M of queries per instance ----------------------------
     def logits(self, cache: Cache, first, last, used, at_start, feasible, fused: bool = False):
@@ -401,9 +401,11 @@ class AttentionModel(nn.Module):
             compat = torch.matmul(query, cache.glimpse_key) + attn_mask  # (B, H, M, n)
             glimpse = torch.matmul(torch.softmax(compat, dim=-1).to(query.dtype), cache.glimpse_val)  # (B, H, M, D/H)
         glimpse = self.project_out(glimpse.transpose(1, 2).reshape(batch, num_q, dim))  # (B, M, D)
-        # Single-head logits in float32 even under autocast: tanh clipping and log-softmax are
-        # where fp16 loses the small probability differences the policy gradient lives on.
-        logits = torch.matmul(glimpse.float(), cache.logit_key.float().transpose(1, 2))  # (B, M, n)
+        # Single-head logits in float32 even under autocast (which would run a matmul in fp16):
+        # tanh clipping and log-softmax are where fp16 loses the small probability differences
+        # the policy gradient lives on.
+        with torch.autocast(glimpse.device.type, enabled=False):
+            logits = torch.matmul(glimpse.float(), cache.logit_key.transpose(1, 2))  # (B, M, n)
         return self.tanh_clipping * torch.tanh(logits) + mask
 
     def log_probs(self, cache: Cache, first, last, used, at_start, feasible, temperature: float = 1.0,

@@ -330,3 +330,25 @@ def test_resolve_device_and_atomic_save(tmp_path):
     save_atomic({"a": 1}, path)
     save_atomic({"a": 2}, path)
     assert torch.load(path)["a"] == 2 and not (tmp_path / "x.pt.tmp").exists()
+
+
+@pytest.mark.parametrize("name", ["tsp10", "cvrp10"])
+def test_mixed_precision_decoding_and_scoring(name):
+    # bf16 autocast on the CPU takes the same casts as fp16 on a GPU: the encoder and glimpse run
+    # in low precision, the logits and log-probs stay float32.
+    env, inst = batch(name, 8)
+    policy = small_policy(env)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        cache = policy.encode(inst)
+        assert cache.nodes.dtype == torch.bfloat16 and cache.logit_key.dtype == torch.float32
+        with torch.no_grad():
+            out = policy.decode(inst, cache.detach(), "sample", 4)
+        log_likelihood, entropy = policy.score(inst, cache, out.actions)
+    check_tours(env, inst, out.actions)
+    assert log_likelihood.dtype == torch.float32 and log_likelihood.requires_grad
+    assert torch.allclose(log_likelihood, out.log_likelihood, atol=0.05 * env.num_loc)
+    log_likelihood.sum().backward()
+    assert all(p.grad is not None and p.grad.isfinite().all() for p in policy.parameters() if p.requires_grad)
+    fp32 = evaluate(policy, inst, 8)
+    bf16 = evaluate(policy, inst, 8, amp_dtype=torch.bfloat16)
+    assert bf16.dtype == torch.float32 and (bf16 - fp32).abs().max() < 0.5 * fp32.max()
