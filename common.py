@@ -517,7 +517,6 @@ class AttentionModel(nn.Module):
 # 4. Greedy evaluation
 # ---------------------------------------------------------------------------------------------
 
-@torch.no_grad()
 def evaluate(policy: AttentionModel, instances: dict, batch_size: int = 1024, device=None,
              num_starts: int = 0, amp_dtype: Optional[torch.dtype] = None) -> torch.Tensor:
     """Greedy cost per instance (CPU tensor, float32), checking every solution with `check_tours`.
@@ -530,15 +529,18 @@ def evaluate(policy: AttentionModel, instances: dict, batch_size: int = 1024, de
     policy.eval()
     env, costs = policy.env, []
     try:
-        for begin in range(0, instances["locs"].shape[0], batch_size):
-            batch = instances_to(index_instances(instances, slice(begin, begin + batch_size)), device)
-            with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                out = policy(batch, "greedy", num_traj=max(num_starts, 1), multistart=num_starts > 0,
-                             need_log_likelihood=False)
-            check_tours(env, batch, out.actions)
-            costs.append(tour_cost(env, batch, out.actions).min(dim=1).values.cpu())  # (B,) best start
+        # inference_mode: like no_grad, minus autograd's version and view bookkeeping (a few % here)
+        with torch.inference_mode():
+            for begin in range(0, instances["locs"].shape[0], batch_size):
+                batch = instances_to(index_instances(instances, slice(begin, begin + batch_size)), device)
+                with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+                    out = policy(batch, "greedy", num_traj=max(num_starts, 1), multistart=num_starts > 0,
+                                 need_log_likelihood=False)
+                check_tours(env, batch, out.actions)
+                costs.append(tour_cost(env, batch, out.actions).min(dim=1).values.cpu())  # (B,) best start
     finally:
         policy.train(was_training)
+    # Concatenated outside inference mode: a normal tensor that callers may modify in place.
     return torch.cat(costs)
 
 

@@ -19,8 +19,10 @@ batch time over all rounds is reported.
   whole epoch's data up front (`wrap_dataset`, greedy); that pass is timed separately and added per
   batch to its (warm-up epoch) training step.
 - Greedy evaluation: ours `common.evaluate` (which also checks every tour), RL4CO's policy with
-  `decode_type="greedy"` (under inference_mode), both at the same batch size on untrained models,
-  alternating for max(rounds, 3) passes over `--eval-size` instances; median rates.
+  `decode_type="greedy"` (under inference_mode), at the same batch size on the same instances with
+  the same (untrained) weights copied into RL4CO's policy, so both decode the same tours (the share of
+  equal tour costs is printed as a check); alternating for max(rounds, 3) passes over `--eval-size`
+  instances, median rates.
 Also printed: GRPO's batch time over our REINFORCE's, and the share of our REINFORCE batch spent
 outside the encoder's forward and backward pass (the part an implementation can still remove).
 """
@@ -122,23 +124,61 @@ def theirs(algo, env_name, opts):
     return times
 
 
-def greedy_rates(env_name, opts, eval_batch_size):
-    """Greedy evaluation instances/s: (ours, RL4CO's), same batch size, untrained models; the two
-    alternate for `--rounds` passes over `--eval-size` instances and the median rates are returned."""
+def rl4co_policy_like(policy: AttentionModel, rl4co_env):
+    """RL4CO's AM policy carrying our policy's weights (its attention biases set to zero: Kool's AM,
+    and ours, has none), so that both make the same greedy decisions and decode the same number of
+    steps. Untrained CVRP policies otherwise differ a lot in how often they return to the depot."""
     from rl4co.models import AttentionModelPolicy
 
+    theirs = AttentionModelPolicy(env_name=rl4co_env.name, num_encoder_layers=len(policy.encoder.layers))
+    ours = policy.state_dict()
+    mapped = {"decoder.context_embedding.project_context.weight": ours["project_step.weight"],
+              "decoder.pointer.project_out.weight": ours["project_out.weight"],
+              "decoder.project_node_embeddings.weight": ours["project_nodes.weight"],
+              "decoder.project_fixed_context.weight": ours["project_graph.weight"]}
+    if "placeholder" in ours:
+        mapped["decoder.context_embedding.W_placeholder"] = ours["placeholder"]
+    for name in ("weight", "bias"):
+        mapped[f"encoder.init_embedding.init_embed.{name}"] = ours[f"encoder.init_embed.{name}"]
+        if "encoder.depot_embed.weight" in ours:
+            mapped[f"encoder.init_embedding.init_embed_depot.{name}"] = ours[f"encoder.depot_embed.{name}"]
+    for i in range(len(policy.encoder.layers)):
+        ours_layer, theirs_layer = f"encoder.layers.{i}.", f"encoder.net.layers.{i}."
+        mapped[theirs_layer + "0.module.Wqkv.weight"] = ours[ours_layer + "qkv.weight"]
+        mapped[theirs_layer + "0.module.out_proj.weight"] = ours[ours_layer + "out.weight"]
+        for theirs_name in ("0.module.Wqkv.bias", "0.module.out_proj.bias"):
+            mapped[theirs_layer + theirs_name] = torch.zeros_like(theirs.state_dict()[theirs_layer + theirs_name])
+        for ours_name, theirs_name in (("ff.0", "2.module.lins.0"), ("ff.2", "2.module.lins.1")):
+            for p in ("weight", "bias"):
+                mapped[f"{theirs_layer}{theirs_name}.{p}"] = ours[f"{ours_layer}{ours_name}.{p}"]
+        for ours_name, theirs_name in (("norm1.norm", "1.normalizer"), ("norm2.norm", "3.normalizer")):
+            for p in ("weight", "bias", "running_mean", "running_var", "num_batches_tracked"):
+                mapped[f"{theirs_layer}{theirs_name}.{p}"] = ours[f"{ours_layer}{ours_name}.{p}"]
+    theirs.load_state_dict(mapped)  # strict: every parameter of theirs is set
+    return theirs.eval()
+
+
+def greedy_rates(env_name, opts, eval_batch_size):
+    """Greedy evaluation instances/s (ours, RL4CO's) and the share of equal tour costs: the same
+    instances, the same weights, the same batch size; the two alternate for max(rounds, 3) passes
+    over `--eval-size` instances and the median rates are returned."""
     env = make_env(env_name)
+    torch.manual_seed(0)
     policy = AttentionModel(env).eval()
-    data = kool_dataset(env, "test", opts.eval_size)
     _, rl4co_env = rl4co_model("pomo", env_name, opts)
-    their_policy = AttentionModelPolicy(env_name=rl4co_env.name, num_encoder_layers=6).eval()
+    their_policy = rl4co_policy_like(policy, rl4co_env)
     batches = [rl4co_env.reset(rl4co_env.generator(batch_size=[eval_batch_size]))
                for _ in range(-(-opts.eval_size // eval_batch_size))]
+    # The same instances in our format: CVRP demands (already divided by the capacity) get the depot's 0.
+    data = {"locs": torch.cat([td["locs"] for td in batches])}
+    if env.problem == "cvrp":
+        data["demand"] = torch.nn.functional.pad(torch.cat([td["demand"] for td in batches]), (1, 0))
+    num_instances = data["locs"].shape[0]
 
     def theirs_pass():
         with torch.inference_mode():
-            for td in batches:
-                their_policy(td.clone(), rl4co_env, phase="test", decode_type="greedy")
+            return torch.cat([-their_policy(td.clone(), rl4co_env, phase="test", decode_type="greedy")["reward"]
+                              for td in batches])
 
     evaluate(policy, {k: v[:eval_batch_size] for k, v in data.items()}, eval_batch_size)  # warm-up
     with torch.inference_mode():
@@ -146,12 +186,13 @@ def greedy_rates(env_name, opts, eval_batch_size):
     ours_rates, theirs_rates = [], []
     for _ in range(max(opts.rounds, 3)):
         start = time.perf_counter()
-        evaluate(policy, data, eval_batch_size)
-        ours_rates.append(opts.eval_size / (time.perf_counter() - start))
+        our_costs = evaluate(policy, data, eval_batch_size)
+        ours_rates.append(num_instances / (time.perf_counter() - start))
         start = time.perf_counter()
-        theirs_pass()
-        theirs_rates.append(eval_batch_size * len(batches) / (time.perf_counter() - start))
-    return statistics.median(ours_rates), statistics.median(theirs_rates)
+        their_costs = theirs_pass()
+        theirs_rates.append(num_instances / (time.perf_counter() - start))
+    same = ((our_costs - their_costs).abs() < 1e-3).float().mean().item()
+    return statistics.median(ours_rates), statistics.median(theirs_rates), same
 
 
 def encoder_seconds(env_name, opts):
@@ -202,10 +243,11 @@ def main():
                               "encoder_fwd_bwd_s": round(encoder, 3),
                               "share_outside_encoder": round(1 - encoder / results["reinforce"], 3)}), flush=True)
         for eval_batch_size in opts.eval_batch_sizes:
-            our_rate, their_rate = greedy_rates(env_name, opts, eval_batch_size)
+            our_rate, their_rate, same = greedy_rates(env_name, opts, eval_batch_size)
             print(json.dumps({"env": env_name, "algo": "greedy_eval", "eval_batch_size": eval_batch_size,
                               "ours_instances_per_s": round(our_rate, 1), "rl4co_instances_per_s": round(their_rate, 1),
-                              "speedup_ours_over_rl4co": round(our_rate / their_rate, 2), **machine}), flush=True)
+                              "speedup_ours_over_rl4co": round(our_rate / their_rate, 2),
+                              "share_of_equal_tour_costs": round(same, 3), **machine}), flush=True)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ from torch.utils.tensorboard import SummaryWriter
 from benchmarks import grid as grid_module
 from benchmarks.evaluate import best_costs, dihedral8, gap_percent
 from benchmarks.report import main as report_main
-from common import AttentionModel, check_tours, generate, make_env, tour_cost
+from common import AttentionModel, check_tours, evaluate, generate, make_env, tour_cost
 from helpers import ROOT, TINY, run_in_process
 
 
@@ -186,3 +186,24 @@ def test_report_puts_the_papers_values_beside_ours(tmp_path, monkeypatch):
     assert "| grpo | 5.81 ± 0.00 | +0.100 | 8.20 ± 0.07 | – |" in report  # mean(5.90, 5.92) - 5.81
     assert "| pomo | 5.90 ± 0.00 | – | 8.48 ± 0.01 | +0.020 |" in report
     assert "The paper's Table 3 (TSP-100)" in report
+
+
+@pytest.mark.parametrize("name", ["tsp10", "cvrp10"])
+def test_rl4co_with_our_weights_decodes_our_greedy_tours(name):
+    # Runs where rl4co is installed (see benchmarks/vs_rl4co.py); skipped elsewhere, as in CI.
+    pytest.importorskip("rl4co")
+    from benchmarks.vs_rl4co import rl4co_policy_like
+    from rl4co.envs import CVRPEnv, TSPEnv
+
+    env = make_env(name)
+    rl4co_env = (TSPEnv if env.problem == "tsp" else CVRPEnv)(generator_params={"num_loc": env.num_loc})
+    torch.manual_seed(0)
+    policy = AttentionModel(env, n_layers=2).eval()
+    theirs = rl4co_policy_like(policy, rl4co_env)
+    td = rl4co_env.reset(rl4co_env.generator(batch_size=[32]))
+    data = {"locs": td["locs"]}
+    if env.problem == "cvrp":
+        data["demand"] = torch.nn.functional.pad(td["demand"], (1, 0))
+    with torch.inference_mode():
+        their_cost = -theirs(td.clone(), rl4co_env, phase="test", decode_type="greedy")["reward"]
+    assert torch.allclose(evaluate(policy, data, 32), their_cost, atol=1e-4)

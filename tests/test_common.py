@@ -294,6 +294,9 @@ def test_evaluate_is_deterministic_restores_mode_and_checks_tours():
     assert torch.equal(evaluate(policy, data, batch_size=50), first)
     assert not policy.training
     assert first.shape == (50,) and (first > 0).all()
+    single = evaluate(policy, data, batch_size=50)  # one batch: still a normal tensor, usable in place
+    assert not single.is_inference() and not first.is_inference()
+    single += 1.0
     best_of_starts = evaluate(policy, data, batch_size=16, num_starts=4)
     with torch.no_grad():
         starts = policy(data, "greedy", num_traj=4, multistart=True).actions  # (50, 4, T)
