@@ -217,7 +217,8 @@ def main():
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--eval-size", type=int, default=2048)
-    parser.add_argument("--eval-batch-sizes", type=int, nargs="+", default=[128, 256, 1024])
+    parser.add_argument("--eval-batch-sizes", type=int, nargs="*", default=[128, 256, 1024],
+                        help="greedy evaluation batch sizes; none: skip the greedy comparison")
     opts = parser.parse_args()
     machine = {"torch": torch.__version__, "threads": torch.get_num_threads(), "batch_size": opts.batch_size}
     for env_name in opts.envs:
