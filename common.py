@@ -281,6 +281,7 @@ class Cache(NamedTuple):
     glimpse_key: torch.Tensor  # (B, H, D/H, n) transposed, times 1/sqrt(D/H)
     glimpse_val: torch.Tensor  # (B, H, n, D/H)
     logit_key: torch.Tensor  # (B, n, D) float32, times 1/sqrt(D)
+    row_offset: torch.Tensor  # (B, 1) long, b * n: where instance b's rows start in a flattened (B*n, D) table
 
     def detach(self) -> "Cache":
         return Cache(*(None if t is None else t.detach() for t in self))
@@ -290,6 +291,11 @@ class Decoded(NamedTuple):
     actions: torch.Tensor  # (B, M, T) long
     log_likelihood: Optional[torch.Tensor]  # (B, M) float32, sum of log-probs of the chosen actions
     entropy: Optional[torch.Tensor]  # (B, M, T) float32, entropy of each step's distribution
+
+
+def masked_entropy(logp: torch.Tensor, feasible: torch.Tensor) -> torch.Tensor:
+    """Entropy of each distribution over the last axis; infeasible nodes (logp -inf) count 0."""
+    return -(logp.exp() * logp.masked_fill(~feasible, 0.0)).sum(-1)
 
 
 class Encoder(nn.Module):
@@ -359,7 +365,8 @@ class AttentionModel(nn.Module):
         return Cache(x, graph, first_context, last_context,
                      (split_heads(glimpse_key).transpose(2, 3) / math.sqrt(head_dim)).contiguous(),  # (B, H, D/H, n)
                      split_heads(glimpse_val).contiguous(),  # (B, H, n, D/H)
-                     logit_key.float() / math.sqrt(dim))  # (B, n, D) float32, see logits()
+                     logit_key.float() / math.sqrt(dim),  # (B, n, D) float32, see logits()
+                     torch.arange(0, batch * n, n, device=x.device)[:, None])  # (B, 1)
 
     # -- one decoding step for any number M of queries per instance ----------------------------
     def logits(self, cache: Cache, first, last, used, at_start, feasible, fused: bool = False):
@@ -368,11 +375,11 @@ class AttentionModel(nn.Module):
         the first step), feasible (B, M, n). M may be G trajectories (step loop) or G*T steps
         (scoring, fused=True: the fused attention kernel)."""
         batch, n, dim = cache.nodes.shape
-        row_offset = torch.arange(0, batch * n, n, device=last.device)[:, None]  # (B, 1)
 
         def pick(table, idx):  # rows idx (B, M) of table (B, n, D) -> (B, M, D)
             # A flat index_select: several times faster than gather with an expanded index on a CPU.
-            return table.reshape(batch * n, dim).index_select(0, (idx + row_offset).view(-1)).view(*idx.shape, dim)
+            flat_idx = (idx + cache.row_offset).view(-1)  # (B*M,)
+            return table.reshape(batch * n, dim).index_select(0, flat_idx).view(*idx.shape, dim)
 
         if self.env.problem == "tsp":
             step = pick(cache.first_context, first) + pick(cache.last_context, last)  # (B, M, D)
@@ -458,7 +465,7 @@ class AttentionModel(nn.Module):
                 if need_log_likelihood:
                     logp = torch.log_softmax(logits, dim=-1)  # (B, M, n)
                     log_p_action = logp.gather(-1, action[..., None]).squeeze(-1)  # (B, M)
-                    step_entropy = -(logp.exp() * logp.masked_fill(~state.feasible, 0.0)).sum(-1)  # (B, M)
+                    step_entropy = masked_entropy(logp, state.feasible)  # (B, M)
             state = step_state(env, instance, state, action)
             actions.append(action)
             if need_log_likelihood:
@@ -496,7 +503,7 @@ class AttentionModel(nn.Module):
         logp = self.log_probs(cache, flat(first), flat(last), flat(used), flat(at_start), flat(feasible),
                               temperature, fused=True).view(batch, num_traj, steps, -1)  # (B, M, T, n)
         log_p_actions = logp.gather(-1, actions[..., None]).squeeze(-1)  # (B, M, T)
-        entropy = -(logp.exp() * logp.masked_fill(~feasible, 0.0)).sum(-1)  # (B, M, T)
+        entropy = masked_entropy(logp, feasible)  # (B, M, T)
         if multistart:  # the forced first step is not the policy's choice
             log_p_actions, entropy = log_p_actions[..., 1:], F.pad(entropy[..., 1:], (1, 0))
         return log_p_actions.sum(-1), entropy

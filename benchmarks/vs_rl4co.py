@@ -69,12 +69,26 @@ def ours(algo, env_name, opts):
         return [e.value / 1000 for e in events.Scalars("charts/batch_time_ms")][opts.warmup:]
 
 
-def rl4co_model(algo, env_name, opts):
+def rl4co_env_for(env_name):
     from rl4co.envs import CVRPEnv, TSPEnv
-    from rl4co.models import POMO, PPO, AttentionModel as RL4COAttentionModel, AttentionModelPolicy
 
     env = make_env(env_name)
-    rl4co_env = (TSPEnv if env.problem == "tsp" else CVRPEnv)(generator_params={"num_loc": env.num_loc})
+    return (TSPEnv if env.problem == "tsp" else CVRPEnv)(generator_params={"num_loc": env.num_loc})
+
+
+def as_our_instances(tds):
+    """RL4CO TensorDicts (after reset) -> one instance dict of ours; CVRP demands (already divided by
+    the capacity) get the depot's 0 in front."""
+    instances = {"locs": torch.cat([td["locs"] for td in tds])}  # (B, nodes, 2), depot first for CVRP
+    if "demand" in tds[0].keys():
+        instances["demand"] = torch.nn.functional.pad(torch.cat([td["demand"] for td in tds]), (1, 0))  # (B, n + 1)
+    return instances
+
+
+def rl4co_model(algo, env_name, opts):
+    from rl4co.models import POMO, PPO, AttentionModel as RL4COAttentionModel, AttentionModelPolicy
+
+    rl4co_env = rl4co_env_for(env_name)
     policy = AttentionModelPolicy(env_name=rl4co_env.name, embed_dim=128, num_encoder_layers=6, num_heads=8,
                                   normalization="batch", feedforward_hidden=512)
     data = dict(batch_size=opts.batch_size, val_batch_size=opts.batch_size, train_data_size=opts.batch_size * opts.batches,
@@ -165,14 +179,11 @@ def greedy_rates(env_name, opts, eval_batch_size):
     env = make_env(env_name)
     torch.manual_seed(0)
     policy = AttentionModel(env).eval()
-    _, rl4co_env = rl4co_model("pomo", env_name, opts)
+    rl4co_env = rl4co_env_for(env_name)
     their_policy = rl4co_policy_like(policy, rl4co_env)
     batches = [rl4co_env.reset(rl4co_env.generator(batch_size=[eval_batch_size]))
                for _ in range(-(-opts.eval_size // eval_batch_size))]
-    # The same instances in our format: CVRP demands (already divided by the capacity) get the depot's 0.
-    data = {"locs": torch.cat([td["locs"] for td in batches])}
-    if env.problem == "cvrp":
-        data["demand"] = torch.nn.functional.pad(torch.cat([td["demand"] for td in batches]), (1, 0))
+    data = as_our_instances(batches)  # the same instances
     num_instances = data["locs"].shape[0]
 
     def theirs_pass():

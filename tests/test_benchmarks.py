@@ -192,18 +192,14 @@ def test_report_puts_the_papers_values_beside_ours(tmp_path, monkeypatch):
 def test_rl4co_with_our_weights_decodes_our_greedy_tours(name):
     # Runs where rl4co is installed (see benchmarks/vs_rl4co.py); skipped elsewhere, as in CI.
     pytest.importorskip("rl4co")
-    from benchmarks.vs_rl4co import rl4co_policy_like
-    from rl4co.envs import CVRPEnv, TSPEnv
+    from benchmarks.vs_rl4co import as_our_instances, rl4co_env_for, rl4co_policy_like
 
-    env = make_env(name)
-    rl4co_env = (TSPEnv if env.problem == "tsp" else CVRPEnv)(generator_params={"num_loc": env.num_loc})
+    rl4co_env = rl4co_env_for(name)
     torch.manual_seed(0)
-    policy = AttentionModel(env, n_layers=2).eval()
+    policy = AttentionModel(make_env(name), n_layers=2).eval()
     theirs = rl4co_policy_like(policy, rl4co_env)
     td = rl4co_env.reset(rl4co_env.generator(batch_size=[32]))
-    data = {"locs": td["locs"]}
-    if env.problem == "cvrp":
-        data["demand"] = torch.nn.functional.pad(td["demand"], (1, 0))
+    data = as_our_instances([td])
     with torch.inference_mode():
         their_cost = -theirs(td.clone(), rl4co_env, phase="test", decode_type="greedy")["reward"]
     assert torch.allclose(evaluate(policy, data, 32), their_cost, atol=1e-4)
