@@ -97,14 +97,16 @@ def kool_dataset(env: Env, split: str, size: int = 10_000) -> dict:
         raise ValueError(f"unknown split {split!r}: expected one of {sorted(seeds)}")
     if not 1 <= size <= 10_000:
         raise ValueError(f"dataset size {size} is out of range: expected 1..10000 (the first K of 10K)")
-    np.random.seed(seeds[split])
+    # A local RandomState draws exactly what np.random.seed(s) + np.random.* would (the legacy
+    # Mersenne Twister), without touching numpy's global state.
+    rng = np.random.RandomState(seeds[split])
     # The draws must cover the full 10K (numpy fills arrays in order), then we take the first K.
     if env.problem == "tsp":
-        locs = np.random.uniform(size=(10_000, env.num_loc, 2))
+        locs = rng.uniform(size=(10_000, env.num_loc, 2))
         return {"locs": torch.tensor(locs[:size], dtype=torch.float32)}
-    depot = np.random.uniform(size=(10_000, 2))
-    customers = np.random.uniform(size=(10_000, env.num_loc, 2))
-    demand = np.random.randint(1, 10, size=(10_000, env.num_loc))
+    depot = rng.uniform(size=(10_000, 2))
+    customers = rng.uniform(size=(10_000, env.num_loc, 2))
+    demand = rng.randint(1, 10, size=(10_000, env.num_loc))
     as_tensor = lambda a: torch.tensor(a[:size], dtype=torch.float32)  # noqa: E731
     return _cvrp_instance(as_tensor(depot)[:, None], as_tensor(customers), as_tensor(demand), env.capacity)
 
@@ -290,7 +292,23 @@ class Cache(NamedTuple):
 class Decoded(NamedTuple):
     actions: torch.Tensor  # (B, M, T) long
     log_likelihood: Optional[torch.Tensor]  # (B, M) float32, sum of log-probs of the chosen actions
-    entropy: Optional[torch.Tensor]  # (B, M, T) float32, entropy of each step's distribution
+    entropy: Optional[torch.Tensor] = None  # (B, M, T) float32, entropy of each step's distribution
+    decisions: Optional[torch.Tensor] = None  # (B, M, T) bool, True where the policy chose among >= 2 nodes
+
+
+def mean_over_decisions(per_step: torch.Tensor, decisions: torch.Tensor) -> torch.Tensor:
+    """Mean of a per-step quantity (B, M, T) over real decisions only: forced steps (POMO's start,
+    the last TSP node) and idle steps (a finished CVRP trajectory at the depot) do not count."""
+    return (per_step * decisions).sum() / decisions.sum().clamp(min=1)  # no host sync
+
+
+def gumbel_max_sample(logits: torch.Tensor, feasible: torch.Tensor, exp_noise=None) -> torch.Tensor:
+    """One draw per row from softmax(logits): argmax(logits - log E), E ~ Exp(1); needs no
+    normalisation and no host sync. The mask goes on after the noise: where E is exactly 0 on an
+    infeasible node, -inf + inf would be NaN, which argmax would pick."""
+    if exp_noise is None:
+        exp_noise = torch.empty_like(logits).exponential_()
+    return (logits - exp_noise.log()).masked_fill(~feasible, float("-inf")).argmax(-1)
 
 
 def masked_entropy(logp: torch.Tensor, feasible: torch.Tensor) -> torch.Tensor:
@@ -331,9 +349,11 @@ class AttentionModel(nn.Module):
     """Kool et al.'s AM: the encoder, then a glimpse decoder with tanh clipping."""
 
     def __init__(self, env: Env, embed_dim: int = 128, n_layers: int = 6, n_heads: int = 8,
-                 ff_hidden: int = 512, normalization: str = "batch", tanh_clipping: float = 10.0):
+                 ff_hidden: int = 512, normalization: str = "batch", tanh_clipping: float = 10.0,
+                 graph_context: bool = True):
         super().__init__()
-        self.env, self.n_heads, self.tanh_clipping = env, n_heads, tanh_clipping
+        # graph_context=False leaves the graph embedding out of the step query (RL4CO's POMO).
+        self.env, self.n_heads, self.tanh_clipping, self.graph_context = env, n_heads, tanh_clipping, graph_context
         self.encoder = Encoder(env, embed_dim, n_layers, n_heads, ff_hidden, normalization)
         if env.problem == "tsp":
             # Stands in for (first, last) node embeddings at the first step.
@@ -342,7 +362,7 @@ class AttentionModel(nn.Module):
         else:
             context_dim = embed_dim + 1  # last node and remaining capacity
         self.project_nodes = nn.Linear(embed_dim, 3 * embed_dim, bias=False)
-        self.project_graph = nn.Linear(embed_dim, embed_dim, bias=False)
+        self.project_graph = nn.Linear(embed_dim, embed_dim, bias=False) if graph_context else None
         self.project_step = nn.Linear(context_dim, embed_dim, bias=False)
         self.project_out = nn.Linear(embed_dim, embed_dim, bias=False)
 
@@ -352,7 +372,10 @@ class AttentionModel(nn.Module):
         batch, n, dim = x.shape
         glimpse_key, glimpse_val, logit_key = self.project_nodes(x).chunk(3, dim=-1)  # 3 x (B, n, D)
         split_heads = lambda t: t.view(batch, n, self.n_heads, -1).transpose(1, 2)  # noqa: E731 (B, H, n, D/H)
-        graph = self.project_graph(x.mean(1, keepdim=True))  # (B, 1, D)
+        if self.graph_context:
+            graph = self.project_graph(x.mean(1, keepdim=True))  # (B, 1, D)
+        else:
+            graph = x.new_zeros(batch, 1, dim)  # (B, 1, D)
         # The step query is linear in the context's node embeddings: project every node once here,
         # and a decoding step gathers rows instead of multiplying a (B, M, 2D) context each step.
         weight = self.project_step.weight  # (D, context_dim)
@@ -443,13 +466,14 @@ class AttentionModel(nn.Module):
         state = init_state(env, instance, num_traj)
         # TSP ends after exactly n steps; CVRP after at most 2n (a depot visit after each customer).
         max_steps = env.num_loc if env.problem == "tsp" else 2 * env.num_loc
-        actions, log_likelihood, entropy = [], 0.0, []
+        actions, log_likelihood, entropy, decisions = [], 0.0, [], []
         done_check_every = 1 if device.type == "cpu" else 8
         for t in range(max_steps):
             if multistart and t == 0:
                 start = torch.arange(num_traj, device=device) + (env.problem == "cvrp")
                 action = start.expand(batch, num_traj)  # (B, M)
                 log_p_action = step_entropy = torch.zeros(batch, num_traj, device=device)
+                step_decision = torch.zeros(batch, num_traj, dtype=torch.bool, device=device)
             else:
                 # At t == 0 every query is at the start: at_start None would mean none is.
                 at_start = torch.ones_like(state.done) if t == 0 else None  # (B, M)
@@ -459,31 +483,31 @@ class AttentionModel(nn.Module):
                 if decode_type == "greedy":
                     action = logits.argmax(-1)  # (B, M), the same argmax as the log-probs'
                 else:
-                    # Gumbel-max sampling: argmax(logits - log E), E ~ Exp(1); needs no
-                    # normalisation and no host sync.
-                    action = (logits - torch.empty_like(logits).exponential_().log()).argmax(-1)  # (B, M)
+                    action = gumbel_max_sample(logits, state.feasible)  # (B, M)
                 if need_log_likelihood:
                     logp = torch.log_softmax(logits, dim=-1)  # (B, M, n)
                     log_p_action = logp.gather(-1, action[..., None]).squeeze(-1)  # (B, M)
                     step_entropy = masked_entropy(logp, state.feasible)  # (B, M)
+                    step_decision = state.feasible.sum(-1) > 1  # (B, M)
             state = step_state(env, instance, state, action)
             actions.append(action)
             if need_log_likelihood:
                 log_likelihood = log_likelihood + log_p_action
                 entropy.append(step_entropy)
+                decisions.append(step_decision)
             # The CVRP done check syncs with the device: test it only once a finish is possible and,
             # on a GPU, every 8th step (idle depot steps after the finish cost nothing but time).
             if env.problem == "cvrp" and t >= env.num_loc and (t - env.num_loc) % done_check_every == 0:
                 if bool(state.done.all()):
                     break
         if not need_log_likelihood:
-            return Decoded(torch.stack(actions, -1), None, None)
-        return Decoded(torch.stack(actions, -1), log_likelihood, torch.stack(entropy, -1))
+            return Decoded(torch.stack(actions, -1), None)
+        return Decoded(torch.stack(actions, -1), log_likelihood, torch.stack(entropy, -1), torch.stack(decisions, -1))
 
     # -- parallel scoring of given actions ------------------------------------------------------
     def score(self, instance: dict, cache: Cache, actions: torch.Tensor, multistart: bool = False,
-              temperature: float = 1.0):
-        """Log-likelihood (B, M) and per-step entropy (B, M, T) of given actions (B, M, T).
+              temperature: float = 1.0) -> Decoded:
+        """Log-likelihood (B, M), per-step entropy and decisions (B, M, T) of given actions (B, M, T).
 
         Every step's context and mask follow from the actions, so the dynamics are replayed
         without the model and all M*T decoding steps are scored in one batched pass. Returns the
@@ -504,9 +528,11 @@ class AttentionModel(nn.Module):
                               temperature, fused=True).view(batch, num_traj, steps, -1)  # (B, M, T, n)
         log_p_actions = logp.gather(-1, actions[..., None]).squeeze(-1)  # (B, M, T)
         entropy = masked_entropy(logp, feasible)  # (B, M, T)
+        decisions = feasible.sum(-1) > 1  # (B, M, T)
         if multistart:  # the forced first step is not the policy's choice
             log_p_actions, entropy = log_p_actions[..., 1:], F.pad(entropy[..., 1:], (1, 0))
-        return log_p_actions.sum(-1), entropy
+            decisions = F.pad(decisions[..., 1:], (1, 0))
+        return Decoded(actions, log_p_actions.sum(-1), entropy, decisions)
 
     def forward(self, instance: dict, decode_type: str = "sample", num_traj: int = 1,
                 multistart: bool = False, temperature: float = 1.0, actions=None,
@@ -516,19 +542,32 @@ class AttentionModel(nn.Module):
         if actions is None:
             return self.decode(instance, cache, decode_type, num_traj, multistart, temperature,
                                need_log_likelihood)
-        log_likelihood, entropy = self.score(instance, cache, actions, multistart, temperature)
-        return Decoded(actions, log_likelihood, entropy)
+        return self.score(instance, cache, actions, multistart, temperature)
 
 
 # ---------------------------------------------------------------------------------------------
 # 4. Greedy evaluation
 # ---------------------------------------------------------------------------------------------
 
+def dihedral8(instance: dict) -> dict:
+    """The 8 symmetries of the unit square applied to every instance: (8 * B, ...), transform-major.
+
+    They are isometries, so a tour has the same length on all 8; the policy sees 8 different inputs.
+    """
+    x, y = instance["locs"][..., :1], instance["locs"][..., 1:]
+    variants = [(x, y), (y, x), (1 - x, y), (y, 1 - x), (x, 1 - y), (1 - y, x), (1 - x, 1 - y), (1 - y, 1 - x)]
+    out = {"locs": torch.cat([torch.cat(v, dim=-1) for v in variants], dim=0)}  # (8B, n, 2)
+    if "demand" in instance:
+        out["demand"] = instance["demand"].repeat(8, 1)  # (8B, n)
+    return out
+
+
 def evaluate(policy: AttentionModel, instances: dict, batch_size: int = 1024, device=None,
-             num_starts: int = 0, amp_dtype: Optional[torch.dtype] = None) -> torch.Tensor:
+             num_starts: int = 0, amp_dtype: Optional[torch.dtype] = None, augment: bool = False) -> torch.Tensor:
     """Greedy cost per instance (CPU tensor, float32), checking every solution with `check_tours`.
 
     num_starts > 0: multi-start greedy (POMO), the best of that many forced starts per instance.
+    augment: greedy on the 8 dihedral transforms of each instance (`dihedral8`), the best.
     The policy runs in eval mode (batch-norm running statistics) and gets its mode back after.
     """
     device = torch.device(device) if device is not None else next(policy.parameters()).device
@@ -540,11 +579,15 @@ def evaluate(policy: AttentionModel, instances: dict, batch_size: int = 1024, de
         with torch.inference_mode():
             for begin in range(0, instances["locs"].shape[0], batch_size):
                 batch = instances_to(index_instances(instances, slice(begin, begin + batch_size)), device)
+                size = batch["locs"].shape[0]
+                if augment:
+                    batch = dihedral8(batch)  # (8B, ...)
                 with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
                     out = policy(batch, "greedy", num_traj=max(num_starts, 1), multistart=num_starts > 0,
                                  need_log_likelihood=False)
                 check_tours(env, batch, out.actions)
-                costs.append(tour_cost(env, batch, out.actions).min(dim=1).values.cpu())  # (B,) best start
+                cost = tour_cost(env, batch, out.actions).min(dim=1).values  # (B or 8B,) best start
+                costs.append(cost.view(-1, size).min(dim=0).values.cpu())  # (B,) best transform
     finally:
         policy.train(was_training)
     # Concatenated outside inference mode: a normal tensor that callers may modify in place.
@@ -573,7 +616,8 @@ def resolve_device(device: str, dtype: str):
     amp = {"fp32": None, "fp16": torch.float16, "bf16": torch.bfloat16}
     if dtype not in amp:
         raise ValueError(f"unknown dtype {dtype!r}: expected auto, fp32, fp16 or bf16")
-    if device.type == "cpu" and dtype != "fp32":
+    # The tests run the CUDA default (fp16 autocast with a GradScaler) on the CPU through this switch.
+    if device.type == "cpu" and dtype != "fp32" and os.environ.get("CPU_AUTOCAST_FOR_TESTS") != "1":
         raise ValueError(f"--dtype {dtype} needs CUDA; on the CPU use --dtype fp32")
     return device, amp[dtype]
 

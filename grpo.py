@@ -7,14 +7,16 @@ over the full batch before minibatching. The policy is then updated with PPO-cli
 trajectory-level ratio exp(logp_new(tau) - logp_old(tau)) (Eq. 2) for K = `update_epochs` inner
 epochs over minibatches of whole groups (a `minibatch_fraction` of the instances with all their G
 trajectories), so the encoder runs once per instance per update: K / fraction = 8 gradient
-updates per batch by default. T falls linearly from 2.0 to 1.0 over the first 30% of the epochs;
-old and new log-probs are both taken at the temperature the trajectories were sampled at.
+updates per batch by default. T falls linearly from 2.0 to 1.0 over the first 30% of the epochs
+(of --epochs at the start of the run; a resume keeps the schedule); old and new log-probs are both taken at the temperature the trajectories were sampled at.
 
 Batch norm and the ratio: in train mode, batch-norm statistics depend on which instances share a
-forward pass. The minibatches are therefore composed once per batch, and the old log-likelihoods
-are scored minibatch by minibatch, before any update, with the composition the updates use; so the
-ratio is exactly 1 at each minibatch's first update (not so if they came from the full-batch
-rollout, as in RL4CO). No critic, no frozen policy.
+forward pass. The minibatches (whole groups) are therefore composed once per batch and each is
+sampled in a forward pass of its own: the log-likelihood the sampler computes is the old
+log-likelihood, under the statistics every update of that minibatch scores with, so the ratio is 1
+(to float32 rounding) at its first update. Advantages are still taken over the whole batch.
+`--rl4co` samples the whole batch in one pass, as the paper's RL4CO code did; its old policy is
+then one no update sees (README: RL4CO behaviour). No critic, no frozen policy.
 
 Usage:
     python grpo.py --env tsp100 --seed 42
@@ -38,7 +40,7 @@ import torch
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-from common import (AttentionModel, check_writable_dir, evaluate, generate, index_instances, kool_dataset, make_env,
+from common import (AttentionModel, Decoded, check_writable_dir, evaluate, generate, index_instances, kool_dataset, mean_over_decisions, make_env,
                     resolve_device, rng_state, save_atomic, set_rng_state, tour_cost)
 
 
@@ -87,7 +89,9 @@ class Args:
     max_consecutive_skips: int = 10
     """stop the run after this many updates in a row with a non-finite loss or gradient"""
     compile: bool = False
-    """torch.compile the encoder(s): for CUDA; on a 2-core CPU it was slower (1.30 s vs 1.11 s)"""
+    """torch.compile the encoder(s): meant for CUDA (slower on a small CPU, see the README)"""
+    rl4co: bool = False
+    """run the paper's RL4CO configuration where it differs from the textbook algorithm (README: RL4CO behaviour)"""
 
     # Algorithm specific arguments
     group_size: int = 4
@@ -106,8 +110,14 @@ class Args:
     """sampling temperature after the annealing"""
     temp_anneal_fraction: float = 0.3
     """fraction of the epochs over which the temperature falls linearly from temp_init to temp_final"""
+    rl4co_full_batch_rollout: bool = False
+    """reproduce RL4CO: sample the whole batch in one pass, old log-likelihoods from it (batch-norm stats no update sees)"""
+    rl4co_clip_scaled_gradients: bool = False
+    """reproduce RL4CO's manual optimization under fp16: clip the loss-scaled gradients (no unscale first)"""
 
     # to be filled in runtime
+    temp_anneal_epochs: float = 0.0
+    """epochs of the temperature annealing: temp_anneal_fraction x --epochs when the run started, kept on resume"""
     num_minibatches: int = 0
     """minibatches per inner epoch (computed: 1 / minibatch_fraction)"""
     num_batches_per_epoch: int = 0
@@ -144,12 +154,15 @@ def grpo_loss(log_likelihood, old_log_likelihood, advantage, clip_coef: float):
     return -surrogate.mean(), approx_kl, clipfrac
 
 
-def temperature_at(epoch: int, epochs: int, temp_init: float, temp_final: float, anneal_fraction: float) -> float:
-    """Linear from temp_init at epoch 0 to temp_final at epoch anneal_fraction * epochs, then flat."""
-    anneal_epochs = anneal_fraction * epochs
+def temperature_at(epoch: int, anneal_epochs: float, temp_init: float, temp_final: float) -> float:
+    """Linear from temp_init at epoch 0 to temp_final at epoch `anneal_epochs`, then flat."""
     if anneal_epochs <= 0:
         return temp_final
     return temp_init + (temp_final - temp_init) * min(1.0, epoch / anneal_epochs)
+
+
+# fp16: the GradScaler halves its scale (from 2**16) at each overflow; below 1 it has given up.
+MIN_LOSS_SCALE = 1.0
 
 
 def fail(message: str):
@@ -172,10 +185,10 @@ if __name__ == "__main__":
         if resumed.get("script") != script:
             fail(f"--resume {args.resume} is a run of {resumed.get('script')}, not {script}: resume it with that script")
         args = tyro.cli(Args, default=Args(**{**saved_args, "resume": args.resume}))
-        for name in ("env", "n_layers", "n_heads", "embed_dim", "normalization"):
+        for name in ("env", "train_size", "batch_size", "n_layers", "n_heads", "embed_dim", "normalization"):
             if getattr(args, name) != saved_args[name]:
                 fail(f"--{name.replace('_', '-')} {getattr(args, name)} does not match the run in --resume {args.resume}, "
-                     f"which has {saved_args[name]}: a resumed run keeps its env and model size")
+                     f"which has {saved_args[name]}: a resumed run keeps its env, epoch and model size")
     try:
         env = make_env(args.env)
         device, amp_dtype = resolve_device(args.device, args.dtype)
@@ -194,6 +207,8 @@ if __name__ == "__main__":
         fail(f"--embed-dim {args.embed_dim} is invalid with --n-heads {args.n_heads}: expected a multiple of it")
     if not args.lr >= 0 or not args.max_grad_norm > 0:
         fail(f"--lr {args.lr} / --max-grad-norm {args.max_grad_norm} are invalid: expected lr >= 0 and max-grad-norm > 0")
+    if args.rl4co:  # the paper's RL4CO runs (README: RL4CO behaviour)
+        args.rl4co_full_batch_rollout = args.rl4co_clip_scaled_gradients = True
     # Algorithm specific checks
     if args.group_size < 2:
         fail(f"--group-size {args.group_size} is invalid: a group needs >= 2 trajectories for its std")
@@ -211,6 +226,9 @@ if __name__ == "__main__":
         fail(f"--minibatch-fraction {args.minibatch_fraction} is invalid with --batch-size {args.batch_size}: "
              "expected 1/k for an integer k that divides the batch size (e.g. 1, 0.5, 0.25)"
              + (f", and a last batch (here {last_batch}) of at least k instances" if last_batch else ""))
+    if not resumed or "temp_anneal_epochs" not in resumed["args"]:
+        # Fixed when the run starts: resuming with more --epochs must not stretch the schedule.
+        args.temp_anneal_epochs = args.temp_anneal_fraction * args.epochs
     args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
     args.updates_per_batch = args.update_epochs * args.num_minibatches
     args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
@@ -236,7 +254,7 @@ if __name__ == "__main__":
     autocast = lambda: torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None)  # noqa: E731
 
     # Loop state; a resumed run takes it, the weights and every random state from last.pt.
-    loop = {"epoch": 0, "batch": 0, "gradient_updates": 0, "instances": 0, "skipped_updates": 0,
+    loop = {"epoch": 0, "batch": 0, "gradient_updates": 0, "instances": 0, "skipped_updates": 0, "scaler_skips": 0,
             "best_val_cost": math.inf, "best_epoch": -1, "wall_time_s": 0.0, "epoch_costs": []}
     if resumed:
         policy.load_state_dict(resumed["model"])
@@ -245,6 +263,7 @@ if __name__ == "__main__":
         loop = resumed["loop"]
         set_rng_state(resumed["rng"], generator)
     gradient_updates, instances, skipped_updates = loop["gradient_updates"], loop["instances"], loop["skipped_updates"]
+    scaler_skips = loop.get("scaler_skips", 0)
     best_val_cost, best_epoch, epoch_costs = loop["best_val_cost"], loop["best_epoch"], loop["epoch_costs"]
     # purge_step hides the batch scalars a killed run logged after its last checkpoint.
     writer = SummaryWriter(run_path, purge_step=instances + 1 if resumed else None)
@@ -253,7 +272,7 @@ if __name__ == "__main__":
     def training_state(next_epoch, next_batch):
         """Everything a resumed run needs to continue exactly where this one stands."""
         state = {"epoch": next_epoch, "batch": next_batch, "gradient_updates": gradient_updates, "instances": instances,
-                "skipped_updates": skipped_updates, "best_val_cost": best_val_cost, "best_epoch": best_epoch,
+                "skipped_updates": skipped_updates, "scaler_skips": scaler_skips, "best_val_cost": best_val_cost, "best_epoch": best_epoch,
                 "wall_time_s": loop_start_wall + time.time() - start_time, "epoch_costs": epoch_costs}
         return {"model": policy.state_dict(), "args": asdict(args), "script": script, "epoch": next_epoch - (next_batch == 0),
                 "gradient_updates": gradient_updates, "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
@@ -275,7 +294,7 @@ if __name__ == "__main__":
     start_time = time.time()
     for epoch in range(loop["epoch"], args.epochs):
         policy.train()
-        temperature = temperature_at(epoch, args.epochs, args.temp_init, args.temp_final, args.temp_anneal_fraction)
+        temperature = temperature_at(epoch, args.temp_anneal_epochs, args.temp_init, args.temp_final)
         epoch_start = time.time()
         first_batch = loop["batch"] if epoch == loop["epoch"] else 0
         for batch_idx in range(first_batch, args.num_batches_per_epoch):
@@ -283,47 +302,59 @@ if __name__ == "__main__":
             batch_size = min(args.batch_size, args.train_size - batch_idx * args.batch_size)
             instance = generate(env, batch_size, device, generator)
 
-            # ROLLOUT: G samples per instance at temperature T, without gradients. The G trajectories
-            # of an instance query one copy of its cached keys.
-            with torch.no_grad(), autocast():
-                actions = policy(instance, "sample", args.group_size, temperature=temperature,
-                                 need_log_likelihood=False).actions  # (B, G, T)
-            cost = tour_cost(env, instance, actions)  # (B, G)
-
-            # ADVANTAGES over the full batch, before minibatching
-            advantage = grpo_advantage(cost, args.adv_eps)  # (B, G)
-
-            # OLD LOG-LIKELIHOODS: score each minibatch (whole groups) before any update, with the
-            # composition its updates will use, so batch-norm statistics match (ratio exactly 1).
-            minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)
+            # ROLLOUT: G samples per instance at temperature T, without gradients, one minibatch
+            # (whole groups) at a time. In train mode batch norm normalizes with the statistics of the
+            # instances in one forward pass, so each minibatch is sampled in a pass of its own: the
+            # sampler's log-likelihood is then the old log-likelihood of the ratio, under the same
+            # statistics its updates score it with. (--rl4co: one pass over the whole batch, as in RL4CO.)
+            minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)  # (b,) each
             mb_instances = [index_instances(instance, mb) for mb in minibatches]  # gathered once for K epochs
-            old_log_likelihood = torch.empty_like(cost)  # (B, G)
             with torch.no_grad(), autocast():
-                for mb, mb_instance in zip(minibatches, mb_instances):
-                    old_log_likelihood[mb] = policy(mb_instance, actions=actions[mb],
-                                                    temperature=temperature).log_likelihood  # (b, G)
+                if args.rl4co_full_batch_rollout:
+                    full = policy(instance, "sample", args.group_size, temperature=temperature)  # (B, G, T), (B, G)
+                    samples = [Decoded(full.actions[mb], full.log_likelihood[mb]) for mb in minibatches]
+                else:
+                    samples = [policy(mb_instance, "sample", args.group_size, temperature=temperature) for mb_instance in mb_instances]
+            # Batch tensors hold the minibatches one after the other: minibatch j is rows[j].
+            rows = torch.arange(batch_size, device=device).tensor_split(args.num_minibatches)
+            cost = torch.cat([tour_cost(env, mb_instance, sample.actions)
+                              for mb_instance, sample in zip(mb_instances, samples)])  # (B, G)
+            old_log_likelihood = torch.cat([sample.log_likelihood for sample in samples])  # (B, G)
+
+            # ADVANTAGES over the full batch
+            advantage = grpo_advantage(cost, args.adv_eps)  # (B, G)
 
             # UPDATE: K inner epochs over the same minibatches, in a fresh order each time
             stats = defaultdict(list)
             for update_epoch in range(args.update_epochs):
                 for j in torch.randperm(args.num_minibatches).tolist():
-                    mb, mb_instance = minibatches[j], mb_instances[j]
+                    mb, mb_instance = rows[j], mb_instances[j]
                     with autocast():
-                        out = policy(mb_instance, actions=actions[mb], temperature=temperature)
+                        out = policy(mb_instance, actions=samples[j].actions, temperature=temperature)
                     loss, approx_kl, clipfrac = grpo_loss(out.log_likelihood, old_log_likelihood[mb], advantage[mb],
                                                           args.clip_coef)
                     optimizer.zero_grad(set_to_none=True)
                     scaler.scale(loss).backward()
-                    scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
+                    if not args.rl4co_clip_scaled_gradients:
+                        scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
                     grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), args.max_grad_norm)
                     # A non-finite loss or gradient skips the step instead of poisoning the weights (one host
-                    # sync per update). An fp16 overflow is the GradScaler's business: it skips the step and
-                    # lowers its scale, which is neither a gradient update nor a failure.
+                    # sync per update). Under fp16 a finite loss with non-finite gradients is an overflow: the
+                    # GradScaler skips the step and halves its scale; counted apart, and fatal once the scale
+                    # has collapsed (then the gradients are not finite at any scale).
                     if torch.isfinite(loss) and torch.isfinite(grad_norm):
                         scaler.step(optimizer)  # optimizer.step() at the current loss scale
                         gradient_updates += 1
                         skips_in_a_row = 0
-                    elif not (scaler.is_enabled() and torch.isfinite(loss)):
+                    elif scaler.is_enabled() and torch.isfinite(loss):
+                        if args.rl4co_clip_scaled_gradients:
+                            scaler.unscale_(optimizer)  # records the overflow, as scaler.step would, for scaler.update()
+                        scaler_skips += 1
+                        if scaler.get_scale() < MIN_LOSS_SCALE:
+                            sys.exit(f"error: the fp16 loss scale fell below {MIN_LOSS_SCALE:g} after {scaler_skips} overflow skips "
+                                     f"(epoch {epoch}, batch {batch_idx}): the gradients are not finite at any scale; stopping. "
+                                     f"last.pt and best.pt hold the last good epoch. Try --dtype bf16 or fp32, or a lower --lr.")
+                    else:
                         skipped_updates, skips_in_a_row = skipped_updates + 1, skips_in_a_row + 1
                         if skips_in_a_row >= args.max_consecutive_skips:
                             sys.exit(f"error: {skips_in_a_row} updates in a row had a non-finite loss or gradient (epoch {epoch}, "
@@ -332,7 +363,7 @@ if __name__ == "__main__":
                     scaler.update()
 
                     for key, scalar in [("policy_loss", loss), ("grad_norm", grad_norm), ("approx_kl", approx_kl),
-                                       ("clipfrac", clipfrac), ("entropy", out.entropy.mean())]:
+                                       ("clipfrac", clipfrac), ("entropy", mean_over_decisions(out.entropy, out.decisions))]:
                         stats[key].append(scalar.detach())
             instances += batch_size
 
@@ -341,6 +372,7 @@ if __name__ == "__main__":
             writer.add_scalar("charts/cost", epoch_costs[-1], instances)
             writer.add_scalar("charts/gradient_updates", gradient_updates, instances)
             writer.add_scalar("charts/skipped_updates", skipped_updates, instances)
+            writer.add_scalar("charts/scaler_skips", scaler_skips, instances)
             writer.add_scalar("charts/instances", instances, instances)
             writer.add_scalar("charts/temperature", temperature, instances)
             writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], instances)
@@ -363,6 +395,7 @@ if __name__ == "__main__":
         val_cost = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
         writer.add_scalar("val/cost", val_cost, epoch)
         writer.add_scalar("val/cost_vs_updates", val_cost, gradient_updates)
+        writer.add_scalar("charts/wall_time_s", loop_start_wall + time.time() - start_time, epoch)  # x-axis of cost vs time
         if val_cost < best_val_cost:
             best_val_cost, best_epoch = val_cost, epoch
             save_atomic({"model": policy.state_dict(), "args": asdict(args), "script": script, "epoch": epoch,
@@ -383,7 +416,7 @@ if __name__ == "__main__":
     wall_time = loop_start_wall + time.time() - start_time
     result = {"env": env.name, "algorithm": args.exp_name, "seed": args.seed, "best_epoch": best["epoch"],
               "best_val_cost": best["val_cost"], "test_cost": test_cost, "gradient_updates": gradient_updates,
-              "skipped_updates": skipped_updates, "instances": instances, "wall_time_s": wall_time, "args": asdict(args)}
+              "skipped_updates": skipped_updates, "scaler_skips": scaler_skips, "instances": instances, "wall_time_s": wall_time, "args": asdict(args)}
     with open(os.path.join(run_path, "result.json"), "w") as f:
         json.dump(result, f, indent=2)
     print(f"{env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} (best epoch {best['epoch']}, "

@@ -10,9 +10,11 @@ frozen policy: the pair is its own reference. The same K = 2 inner epochs over m
 quarter of the instances (with both trajectories) and the same temperature schedule (2.0 -> 1.0
 over the first 30% of the epochs) as GRPO: 8 gradient updates per batch.
 
-Batch norm and the ratio: the minibatches are composed once per batch and the old log-likelihoods
-scored per minibatch before any update, with the composition its updates use, so that
-delta == delta_old exactly at each minibatch's first update.
+Batch norm and the ratio: the minibatches (whole pairs) are composed once per batch and each is
+sampled in a forward pass of its own, so the sampler's log-likelihoods are the old ones under the
+batch-norm statistics its updates use: delta == delta_old (to float32 rounding) at each
+minibatch's first update. `--rl4co` samples the whole batch in one pass instead (README: RL4CO
+behaviour).
 
 Usage:
     python p3o.py --env tsp100 --seed 42
@@ -36,7 +38,7 @@ import torch
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-from common import (AttentionModel, check_writable_dir, evaluate, generate, index_instances, kool_dataset, make_env,
+from common import (AttentionModel, Decoded, check_writable_dir, evaluate, generate, index_instances, kool_dataset, mean_over_decisions, make_env,
                     resolve_device, rng_state, save_atomic, set_rng_state, tour_cost)
 
 
@@ -85,7 +87,9 @@ class Args:
     max_consecutive_skips: int = 10
     """stop the run after this many updates in a row with a non-finite loss or gradient"""
     compile: bool = False
-    """torch.compile the encoder(s): for CUDA; on a 2-core CPU it was slower (1.30 s vs 1.11 s)"""
+    """torch.compile the encoder(s): meant for CUDA (slower on a small CPU, see the README)"""
+    rl4co: bool = False
+    """run the paper's RL4CO configuration where it differs from the textbook algorithm (README: RL4CO behaviour)"""
 
     # Algorithm specific arguments
     update_epochs: int = 2
@@ -100,8 +104,14 @@ class Args:
     """sampling temperature after the annealing"""
     temp_anneal_fraction: float = 0.3
     """fraction of the epochs over which the temperature falls linearly from temp_init to temp_final"""
+    rl4co_full_batch_rollout: bool = False
+    """reproduce RL4CO: sample the whole batch in one pass, old log-likelihoods from it (batch-norm stats no update sees)"""
+    rl4co_clip_scaled_gradients: bool = False
+    """reproduce RL4CO's manual optimization under fp16: clip the loss-scaled gradients (no unscale first)"""
 
     # to be filled in runtime
+    temp_anneal_epochs: float = 0.0
+    """epochs of the temperature annealing: temp_anneal_fraction x --epochs when the run started, kept on resume"""
     num_minibatches: int = 0
     """minibatches per inner epoch (computed: 1 / minibatch_fraction)"""
     num_batches_per_epoch: int = 0
@@ -137,12 +147,15 @@ def p3o_loss(log_likelihood, old_log_likelihood, advantage, clip_coef: float):
     return -objective.mean(), approx_kl, clipfrac
 
 
-def temperature_at(epoch: int, epochs: int, temp_init: float, temp_final: float, anneal_fraction: float) -> float:
-    """Linear from temp_init at epoch 0 to temp_final at epoch anneal_fraction * epochs, then flat."""
-    anneal_epochs = anneal_fraction * epochs
+def temperature_at(epoch: int, anneal_epochs: float, temp_init: float, temp_final: float) -> float:
+    """Linear from temp_init at epoch 0 to temp_final at epoch `anneal_epochs`, then flat."""
     if anneal_epochs <= 0:
         return temp_final
     return temp_init + (temp_final - temp_init) * min(1.0, epoch / anneal_epochs)
+
+
+# fp16: the GradScaler halves its scale (from 2**16) at each overflow; below 1 it has given up.
+MIN_LOSS_SCALE = 1.0
 
 
 def fail(message: str):
@@ -165,10 +178,10 @@ if __name__ == "__main__":
         if resumed.get("script") != script:
             fail(f"--resume {args.resume} is a run of {resumed.get('script')}, not {script}: resume it with that script")
         args = tyro.cli(Args, default=Args(**{**saved_args, "resume": args.resume}))
-        for name in ("env", "n_layers", "n_heads", "embed_dim", "normalization"):
+        for name in ("env", "train_size", "batch_size", "n_layers", "n_heads", "embed_dim", "normalization"):
             if getattr(args, name) != saved_args[name]:
                 fail(f"--{name.replace('_', '-')} {getattr(args, name)} does not match the run in --resume {args.resume}, "
-                     f"which has {saved_args[name]}: a resumed run keeps its env and model size")
+                     f"which has {saved_args[name]}: a resumed run keeps its env, epoch and model size")
     try:
         env = make_env(args.env)
         device, amp_dtype = resolve_device(args.device, args.dtype)
@@ -187,6 +200,8 @@ if __name__ == "__main__":
         fail(f"--embed-dim {args.embed_dim} is invalid with --n-heads {args.n_heads}: expected a multiple of it")
     if not args.lr >= 0 or not args.max_grad_norm > 0:
         fail(f"--lr {args.lr} / --max-grad-norm {args.max_grad_norm} are invalid: expected lr >= 0 and max-grad-norm > 0")
+    if args.rl4co:  # the paper's RL4CO runs (README: RL4CO behaviour)
+        args.rl4co_full_batch_rollout = args.rl4co_clip_scaled_gradients = True
     # Algorithm specific checks
     if args.update_epochs < 1:
         fail(f"--update-epochs {args.update_epochs} is invalid: expected an integer >= 1")
@@ -202,6 +217,9 @@ if __name__ == "__main__":
         fail(f"--minibatch-fraction {args.minibatch_fraction} is invalid with --batch-size {args.batch_size}: "
              "expected 1/k for an integer k that divides the batch size (e.g. 1, 0.5, 0.25)"
              + (f", and a last batch (here {last_batch}) of at least k instances" if last_batch else ""))
+    if not resumed or "temp_anneal_epochs" not in resumed["args"]:
+        # Fixed when the run starts: resuming with more --epochs must not stretch the schedule.
+        args.temp_anneal_epochs = args.temp_anneal_fraction * args.epochs
     args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
     args.updates_per_batch = args.update_epochs * args.num_minibatches
     args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
@@ -227,7 +245,7 @@ if __name__ == "__main__":
     autocast = lambda: torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None)  # noqa: E731
 
     # Loop state; a resumed run takes it, the weights and every random state from last.pt.
-    loop = {"epoch": 0, "batch": 0, "gradient_updates": 0, "instances": 0, "skipped_updates": 0,
+    loop = {"epoch": 0, "batch": 0, "gradient_updates": 0, "instances": 0, "skipped_updates": 0, "scaler_skips": 0,
             "best_val_cost": math.inf, "best_epoch": -1, "wall_time_s": 0.0, "epoch_costs": []}
     if resumed:
         policy.load_state_dict(resumed["model"])
@@ -236,6 +254,7 @@ if __name__ == "__main__":
         loop = resumed["loop"]
         set_rng_state(resumed["rng"], generator)
     gradient_updates, instances, skipped_updates = loop["gradient_updates"], loop["instances"], loop["skipped_updates"]
+    scaler_skips = loop.get("scaler_skips", 0)
     best_val_cost, best_epoch, epoch_costs = loop["best_val_cost"], loop["best_epoch"], loop["epoch_costs"]
     # purge_step hides the batch scalars a killed run logged after its last checkpoint.
     writer = SummaryWriter(run_path, purge_step=instances + 1 if resumed else None)
@@ -244,7 +263,7 @@ if __name__ == "__main__":
     def training_state(next_epoch, next_batch):
         """Everything a resumed run needs to continue exactly where this one stands."""
         state = {"epoch": next_epoch, "batch": next_batch, "gradient_updates": gradient_updates, "instances": instances,
-                "skipped_updates": skipped_updates, "best_val_cost": best_val_cost, "best_epoch": best_epoch,
+                "skipped_updates": skipped_updates, "scaler_skips": scaler_skips, "best_val_cost": best_val_cost, "best_epoch": best_epoch,
                 "wall_time_s": loop_start_wall + time.time() - start_time, "epoch_costs": epoch_costs}
         return {"model": policy.state_dict(), "args": asdict(args), "script": script, "epoch": next_epoch - (next_batch == 0),
                 "gradient_updates": gradient_updates, "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
@@ -266,7 +285,7 @@ if __name__ == "__main__":
     start_time = time.time()
     for epoch in range(loop["epoch"], args.epochs):
         policy.train()
-        temperature = temperature_at(epoch, args.epochs, args.temp_init, args.temp_final, args.temp_anneal_fraction)
+        temperature = temperature_at(epoch, args.temp_anneal_epochs, args.temp_init, args.temp_final)
         epoch_start = time.time()
         first_batch = loop["batch"] if epoch == loop["epoch"] else 0
         for batch_idx in range(first_batch, args.num_batches_per_epoch):
@@ -274,47 +293,59 @@ if __name__ == "__main__":
             batch_size = min(args.batch_size, args.train_size - batch_idx * args.batch_size)
             instance = generate(env, batch_size, device, generator)
 
-            # ROLLOUT: a pair of samples per instance at temperature T, without gradients. Both
-            # trajectories of an instance query one copy of its cached keys.
-            with torch.no_grad(), autocast():
-                actions = policy(instance, "sample", 2, temperature=temperature,
-                                 need_log_likelihood=False).actions  # (B, 2, T)
-            cost = tour_cost(env, instance, actions)  # (B, 2)
-
-            # ADVANTAGES over the full batch, before minibatching
-            advantage = p3o_advantage(cost)  # (B,)
-
-            # OLD LOG-LIKELIHOODS: score each minibatch (whole pairs) before any update, with the
-            # composition its updates will use, so batch-norm statistics match (delta == delta_old).
-            minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)
+            # ROLLOUT: 2 samples per instance at temperature T, without gradients, one minibatch
+            # (whole pairs) at a time. In train mode batch norm normalizes with the statistics of the
+            # instances in one forward pass, so each minibatch is sampled in a pass of its own: the
+            # sampler's log-likelihood is then the old log-likelihood of the ratio, under the same
+            # statistics its updates score it with. (--rl4co: one pass over the whole batch, as in RL4CO.)
+            minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)  # (b,) each
             mb_instances = [index_instances(instance, mb) for mb in minibatches]  # gathered once for K epochs
-            old_log_likelihood = torch.empty_like(cost)  # (B, 2)
             with torch.no_grad(), autocast():
-                for mb, mb_instance in zip(minibatches, mb_instances):
-                    old_log_likelihood[mb] = policy(mb_instance, actions=actions[mb],
-                                                    temperature=temperature).log_likelihood  # (b, 2)
+                if args.rl4co_full_batch_rollout:
+                    full = policy(instance, "sample", 2, temperature=temperature)  # (B, 2, T), (B, 2)
+                    samples = [Decoded(full.actions[mb], full.log_likelihood[mb]) for mb in minibatches]
+                else:
+                    samples = [policy(mb_instance, "sample", 2, temperature=temperature) for mb_instance in mb_instances]
+            # Batch tensors hold the minibatches one after the other: minibatch j is rows[j].
+            rows = torch.arange(batch_size, device=device).tensor_split(args.num_minibatches)
+            cost = torch.cat([tour_cost(env, mb_instance, sample.actions)
+                              for mb_instance, sample in zip(mb_instances, samples)])  # (B, 2)
+            old_log_likelihood = torch.cat([sample.log_likelihood for sample in samples])  # (B, 2)
+
+            # ADVANTAGES over the full batch
+            advantage = p3o_advantage(cost)  # (B,)
 
             # UPDATE: K inner epochs over the same minibatches, in a fresh order each time
             stats = defaultdict(list)
             for update_epoch in range(args.update_epochs):
                 for j in torch.randperm(args.num_minibatches).tolist():
-                    mb, mb_instance = minibatches[j], mb_instances[j]
+                    mb, mb_instance = rows[j], mb_instances[j]
                     with autocast():
-                        out = policy(mb_instance, actions=actions[mb], temperature=temperature)
+                        out = policy(mb_instance, actions=samples[j].actions, temperature=temperature)
                     loss, approx_kl, clipfrac = p3o_loss(out.log_likelihood, old_log_likelihood[mb], advantage[mb],
                                                          args.clip_coef)
                     optimizer.zero_grad(set_to_none=True)
                     scaler.scale(loss).backward()
-                    scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
+                    if not args.rl4co_clip_scaled_gradients:
+                        scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
                     grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), args.max_grad_norm)
                     # A non-finite loss or gradient skips the step instead of poisoning the weights (one host
-                    # sync per update). An fp16 overflow is the GradScaler's business: it skips the step and
-                    # lowers its scale, which is neither a gradient update nor a failure.
+                    # sync per update). Under fp16 a finite loss with non-finite gradients is an overflow: the
+                    # GradScaler skips the step and halves its scale; counted apart, and fatal once the scale
+                    # has collapsed (then the gradients are not finite at any scale).
                     if torch.isfinite(loss) and torch.isfinite(grad_norm):
                         scaler.step(optimizer)  # optimizer.step() at the current loss scale
                         gradient_updates += 1
                         skips_in_a_row = 0
-                    elif not (scaler.is_enabled() and torch.isfinite(loss)):
+                    elif scaler.is_enabled() and torch.isfinite(loss):
+                        if args.rl4co_clip_scaled_gradients:
+                            scaler.unscale_(optimizer)  # records the overflow, as scaler.step would, for scaler.update()
+                        scaler_skips += 1
+                        if scaler.get_scale() < MIN_LOSS_SCALE:
+                            sys.exit(f"error: the fp16 loss scale fell below {MIN_LOSS_SCALE:g} after {scaler_skips} overflow skips "
+                                     f"(epoch {epoch}, batch {batch_idx}): the gradients are not finite at any scale; stopping. "
+                                     f"last.pt and best.pt hold the last good epoch. Try --dtype bf16 or fp32, or a lower --lr.")
+                    else:
                         skipped_updates, skips_in_a_row = skipped_updates + 1, skips_in_a_row + 1
                         if skips_in_a_row >= args.max_consecutive_skips:
                             sys.exit(f"error: {skips_in_a_row} updates in a row had a non-finite loss or gradient (epoch {epoch}, "
@@ -323,7 +354,7 @@ if __name__ == "__main__":
                     scaler.update()
 
                     for key, scalar in [("policy_loss", loss), ("grad_norm", grad_norm), ("approx_kl", approx_kl),
-                                       ("clipfrac", clipfrac), ("entropy", out.entropy.mean())]:
+                                       ("clipfrac", clipfrac), ("entropy", mean_over_decisions(out.entropy, out.decisions))]:
                         stats[key].append(scalar.detach())
             instances += batch_size
 
@@ -332,6 +363,7 @@ if __name__ == "__main__":
             writer.add_scalar("charts/cost", epoch_costs[-1], instances)
             writer.add_scalar("charts/gradient_updates", gradient_updates, instances)
             writer.add_scalar("charts/skipped_updates", skipped_updates, instances)
+            writer.add_scalar("charts/scaler_skips", scaler_skips, instances)
             writer.add_scalar("charts/instances", instances, instances)
             writer.add_scalar("charts/temperature", temperature, instances)
             writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], instances)
@@ -354,6 +386,7 @@ if __name__ == "__main__":
         val_cost = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
         writer.add_scalar("val/cost", val_cost, epoch)
         writer.add_scalar("val/cost_vs_updates", val_cost, gradient_updates)
+        writer.add_scalar("charts/wall_time_s", loop_start_wall + time.time() - start_time, epoch)  # x-axis of cost vs time
         if val_cost < best_val_cost:
             best_val_cost, best_epoch = val_cost, epoch
             save_atomic({"model": policy.state_dict(), "args": asdict(args), "script": script, "epoch": epoch,
@@ -374,7 +407,7 @@ if __name__ == "__main__":
     wall_time = loop_start_wall + time.time() - start_time
     result = {"env": env.name, "algorithm": args.exp_name, "seed": args.seed, "best_epoch": best["epoch"],
               "best_val_cost": best["val_cost"], "test_cost": test_cost, "gradient_updates": gradient_updates,
-              "skipped_updates": skipped_updates, "instances": instances, "wall_time_s": wall_time, "args": asdict(args)}
+              "skipped_updates": skipped_updates, "scaler_skips": scaler_skips, "instances": instances, "wall_time_s": wall_time, "args": asdict(args)}
     with open(os.path.join(run_path, "result.json"), "w") as f:
         json.dump(result, f, indent=2)
     print(f"{env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} (best epoch {best['epoch']}, "

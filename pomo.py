@@ -6,7 +6,10 @@ CVRP a customer, never the depot); the shared baseline is the mean cost of the i
 trajectories, so advantage = mean_G(C) - C(tau). One gradient update per batch, temperature 1.
 `--num-starts N` (all nodes) is the original POMO. Validation and test report the greedy cost of
 the best of the G starts (val/cost, test_cost) and the single-start greedy cost beside it
-(val/cost_single, test_cost_single), comparable with the other four algorithms.
+(val/cost_single, test_cost_single), comparable with the other four algorithms. `--rl4co` takes
+RL4CO's POMO defaults where the paper does not state its own (instance norm, no graph embedding in
+the decoder's query, validation and test on the 8 dihedral transforms) and keeps the paper's G = 4
+(RL4CO's default is all N; README: RL4CO behaviour).
 
 Usage:
     python pomo.py --env tsp100 --seed 42
@@ -29,8 +32,8 @@ import torch
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-from common import (AttentionModel, check_writable_dir, evaluate, generate, kool_dataset, make_env, resolve_device,
-                    rng_state, save_atomic, set_rng_state, tour_cost)
+from common import (AttentionModel, check_writable_dir, evaluate, generate, kool_dataset, make_env, mean_over_decisions,
+                    resolve_device, rng_state, save_atomic, set_rng_state, tour_cost)
 
 
 @dataclass
@@ -78,11 +81,17 @@ class Args:
     max_consecutive_skips: int = 10
     """stop the run after this many updates in a row with a non-finite loss or gradient"""
     compile: bool = False
-    """torch.compile the encoder(s): for CUDA; on a 2-core CPU it was slower (1.30 s vs 1.11 s)"""
+    """torch.compile the encoder(s): meant for CUDA (slower on a small CPU, see the README)"""
+    rl4co: bool = False
+    """run the paper's RL4CO configuration where it differs from the textbook algorithm (README: RL4CO behaviour)"""
 
     # Algorithm specific arguments
     num_starts: int = 4
     """G: forced start nodes (trajectories) per instance, 2..N; N is the original POMO"""
+    graph_context: bool = True
+    """the decoder's query includes the graph embedding, as in Kool's AM (RL4CO's POMO: without; off with --rl4co)"""
+    augment: bool = False
+    """validate and test on the 8 dihedral transforms of each instance, the best (RL4CO's POMO; on with --rl4co)"""
 
     # to be filled in runtime
     num_batches_per_epoch: int = 0
@@ -105,6 +114,10 @@ def pomo_loss(cost: torch.Tensor, log_likelihood: torch.Tensor):
     return -(advantage * log_likelihood).mean(), advantage
 
 
+# fp16: the GradScaler halves its scale (from 2**16) at each overflow; below 1 it has given up.
+MIN_LOSS_SCALE = 1.0
+
+
 def fail(message: str):
     """Bad input: one line on stderr, exit status 2, before any work."""
     print(f"error: {message}", file=sys.stderr)
@@ -125,10 +138,11 @@ if __name__ == "__main__":
         if resumed.get("script") != script:
             fail(f"--resume {args.resume} is a run of {resumed.get('script')}, not {script}: resume it with that script")
         args = tyro.cli(Args, default=Args(**{**saved_args, "resume": args.resume}))
-        for name in ("env", "n_layers", "n_heads", "embed_dim", "normalization"):
+        for name in ("env", "train_size", "batch_size", "n_layers", "n_heads", "embed_dim", "normalization",
+                     "graph_context"):
             if getattr(args, name) != saved_args[name]:
                 fail(f"--{name.replace('_', '-')} {getattr(args, name)} does not match the run in --resume {args.resume}, "
-                     f"which has {saved_args[name]}: a resumed run keeps its env and model size")
+                     f"which has {saved_args[name]}: a resumed run keeps its env, epoch and model size")
     try:
         env = make_env(args.env)
         device, amp_dtype = resolve_device(args.device, args.dtype)
@@ -147,6 +161,8 @@ if __name__ == "__main__":
         fail(f"--embed-dim {args.embed_dim} is invalid with --n-heads {args.n_heads}: expected a multiple of it")
     if not args.lr >= 0 or not args.max_grad_norm > 0:
         fail(f"--lr {args.lr} / --max-grad-norm {args.max_grad_norm} are invalid: expected lr >= 0 and max-grad-norm > 0")
+    if args.rl4co:  # RL4CO's POMO (README: RL4CO behaviour); G stays the paper's 4, RL4CO's default is all N
+        args.normalization, args.graph_context, args.augment = "instance", False, True
     # Algorithm specific checks
     if not 2 <= args.num_starts <= env.num_loc:
         fail(f"--num-starts {args.num_starts} is invalid for {env.name}: expected 2..{env.num_loc} "
@@ -167,7 +183,8 @@ if __name__ == "__main__":
     generator = torch.Generator(device).manual_seed(args.seed)
     val_set, test_set = kool_dataset(env, "val", args.val_size), kool_dataset(env, "test", args.test_size)
 
-    policy = AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization).to(device)
+    policy = AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization,
+                            graph_context=args.graph_context).to(device)
     if args.compile:
         policy.encoder.compile()  # in place: checkpoints keep the plain parameter names
     optimizer = torch.optim.Adam(policy.parameters(), lr=args.lr)
@@ -176,7 +193,7 @@ if __name__ == "__main__":
     autocast = lambda: torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None)  # noqa: E731
 
     # Loop state; a resumed run takes it, the weights and every random state from last.pt.
-    loop = {"epoch": 0, "batch": 0, "gradient_updates": 0, "instances": 0, "skipped_updates": 0,
+    loop = {"epoch": 0, "batch": 0, "gradient_updates": 0, "instances": 0, "skipped_updates": 0, "scaler_skips": 0,
             "best_val_cost": math.inf, "best_epoch": -1, "wall_time_s": 0.0, "epoch_costs": []}
     if resumed:
         policy.load_state_dict(resumed["model"])
@@ -185,6 +202,7 @@ if __name__ == "__main__":
         loop = resumed["loop"]
         set_rng_state(resumed["rng"], generator)
     gradient_updates, instances, skipped_updates = loop["gradient_updates"], loop["instances"], loop["skipped_updates"]
+    scaler_skips = loop.get("scaler_skips", 0)
     best_val_cost, best_epoch, epoch_costs = loop["best_val_cost"], loop["best_epoch"], loop["epoch_costs"]
     # purge_step hides the batch scalars a killed run logged after its last checkpoint.
     writer = SummaryWriter(run_path, purge_step=instances + 1 if resumed else None)
@@ -193,7 +211,7 @@ if __name__ == "__main__":
     def training_state(next_epoch, next_batch):
         """Everything a resumed run needs to continue exactly where this one stands."""
         state = {"epoch": next_epoch, "batch": next_batch, "gradient_updates": gradient_updates, "instances": instances,
-                "skipped_updates": skipped_updates, "best_val_cost": best_val_cost, "best_epoch": best_epoch,
+                "skipped_updates": skipped_updates, "scaler_skips": scaler_skips, "best_val_cost": best_val_cost, "best_epoch": best_epoch,
                 "wall_time_s": loop_start_wall + time.time() - start_time, "epoch_costs": epoch_costs}
         return {"model": policy.state_dict(), "args": asdict(args), "script": script, "epoch": next_epoch - (next_batch == 0),
                 "gradient_updates": gradient_updates, "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
@@ -230,23 +248,30 @@ if __name__ == "__main__":
                 with torch.no_grad():
                     actions = policy.decode(instance, cache.detach(), "sample", args.num_starts, multistart=True,
                                             need_log_likelihood=False).actions  # (B, G, T)
-                log_likelihood, entropy = policy.score(instance, cache, actions, multistart=True)  # (B, G), (B, G, T)
+                scored = policy.score(instance, cache, actions, multistart=True)  # log-likelihood (B, G), entropy (B, G, T)
             cost = tour_cost(env, instance, actions)  # (B, G)
 
             # ADVANTAGE AND UPDATE
-            loss, advantage = pomo_loss(cost, log_likelihood)
+            loss, advantage = pomo_loss(cost, scored.log_likelihood)
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
             grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), args.max_grad_norm)
             # A non-finite loss or gradient skips the step instead of poisoning the weights (one host
-            # sync per update). An fp16 overflow is the GradScaler's business: it skips the step and
-            # lowers its scale, which is neither a gradient update nor a failure.
+            # sync per update). Under fp16 a finite loss with non-finite gradients is an overflow: the
+            # GradScaler skips the step and halves its scale; counted apart, and fatal once the scale
+            # has collapsed (then the gradients are not finite at any scale).
             if torch.isfinite(loss) and torch.isfinite(grad_norm):
                 scaler.step(optimizer)  # optimizer.step() at the current loss scale
                 gradient_updates += 1
                 skips_in_a_row = 0
-            elif not (scaler.is_enabled() and torch.isfinite(loss)):
+            elif scaler.is_enabled() and torch.isfinite(loss):
+                scaler_skips += 1
+                if scaler.get_scale() < MIN_LOSS_SCALE:
+                    sys.exit(f"error: the fp16 loss scale fell below {MIN_LOSS_SCALE:g} after {scaler_skips} overflow skips "
+                             f"(epoch {epoch}, batch {batch_idx}): the gradients are not finite at any scale; stopping. "
+                             f"last.pt and best.pt hold the last good epoch. Try --dtype bf16 or fp32, or a lower --lr.")
+            else:
                 skipped_updates, skips_in_a_row = skipped_updates + 1, skips_in_a_row + 1
                 if skips_in_a_row >= args.max_consecutive_skips:
                     sys.exit(f"error: {skips_in_a_row} updates in a row had a non-finite loss or gradient (epoch {epoch}, "
@@ -260,6 +285,7 @@ if __name__ == "__main__":
             writer.add_scalar("charts/cost", epoch_costs[-1], instances)
             writer.add_scalar("charts/gradient_updates", gradient_updates, instances)
             writer.add_scalar("charts/skipped_updates", skipped_updates, instances)
+            writer.add_scalar("charts/scaler_skips", scaler_skips, instances)
             writer.add_scalar("charts/instances", instances, instances)
             writer.add_scalar("charts/temperature", 1.0, instances)
             writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], instances)
@@ -267,7 +293,7 @@ if __name__ == "__main__":
             writer.add_scalar("losses/policy_loss", loss.item(), instances)
             writer.add_scalar("losses/grad_norm", grad_norm.item(), instances)
             writer.add_scalar("losses/advantage_std", advantage.std().item(), instances)
-            writer.add_scalar("losses/entropy", entropy.mean().item(), instances)
+            writer.add_scalar("losses/entropy", mean_over_decisions(scored.entropy, scored.decisions).item(), instances)
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), instances)
             if stop_signals:
@@ -280,10 +306,12 @@ if __name__ == "__main__":
         if device.type == "cuda":
             writer.add_scalar("charts/peak_memory_gb", torch.cuda.max_memory_allocated(device) / 2**30, epoch)
         # VALIDATION (best of the G starts; single-start greedy beside it), CHECKPOINTS
-        val_cost = evaluate(policy, val_set, args.eval_batch_size, num_starts=args.num_starts, amp_dtype=amp_dtype).mean().item()
+        val_cost = evaluate(policy, val_set, args.eval_batch_size, num_starts=args.num_starts, amp_dtype=amp_dtype,
+                            augment=args.augment).mean().item()
         val_cost_single = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
         writer.add_scalar("val/cost", val_cost, epoch)
         writer.add_scalar("val/cost_vs_updates", val_cost, gradient_updates)
+        writer.add_scalar("charts/wall_time_s", loop_start_wall + time.time() - start_time, epoch)  # x-axis of cost vs time
         writer.add_scalar("val/cost_single", val_cost_single, epoch)
         if val_cost < best_val_cost:
             best_val_cost, best_epoch = val_cost, epoch
@@ -298,17 +326,19 @@ if __name__ == "__main__":
 
     # TEST: reload the best checkpoint from disk and evaluate it on the fixed test set
     best = torch.load(os.path.join(run_path, "best.pt"), map_location=device, weights_only=True)
-    best_policy = AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization)
+    best_policy = AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization,
+                                 graph_context=args.graph_context)
     best_policy.load_state_dict(best["model"])
     best_policy.to(device)
-    test_cost = evaluate(best_policy, test_set, args.eval_batch_size, num_starts=args.num_starts, amp_dtype=amp_dtype).mean().item()
+    test_cost = evaluate(best_policy, test_set, args.eval_batch_size, num_starts=args.num_starts, amp_dtype=amp_dtype,
+                         augment=args.augment).mean().item()
     test_cost_single = evaluate(best_policy, test_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
     writer.add_scalar("test/cost", test_cost, best["epoch"])
     writer.add_scalar("test/cost_single", test_cost_single, best["epoch"])
     wall_time = loop_start_wall + time.time() - start_time
     result = {"env": env.name, "algorithm": args.exp_name, "seed": args.seed, "best_epoch": best["epoch"],
               "best_val_cost": best["val_cost"], "test_cost": test_cost, "test_cost_single": test_cost_single, "gradient_updates": gradient_updates,
-              "skipped_updates": skipped_updates, "instances": instances, "wall_time_s": wall_time, "args": asdict(args)}
+              "skipped_updates": skipped_updates, "scaler_skips": scaler_skips, "instances": instances, "wall_time_s": wall_time, "args": asdict(args)}
     with open(os.path.join(run_path, "result.json"), "w") as f:
         json.dump(result, f, indent=2)
     print(f"{env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} (single-start {test_cost_single:.4f}; best epoch {best['epoch']}, "

@@ -8,12 +8,17 @@ node, averaged over the nodes) predicts the episode cost V(x) ~ E[C(tau) | x]; t
 A = V(x) - C(tau) (= R(tau) - (-V(x)) with R = -C), computed once per batch with the critic
 detached. Loss = clipped surrogate (eps 0.2) + 0.5 * Huber(V(x), C(tau)) - ent_coef * entropy
 (ent_coef 0 by default), one Adam over actor and critic; K = 2 inner epochs over minibatches of a
-quarter of the batch: 8 gradient updates per batch. Fresh instances every epoch; RL4CO reuses one
-fixed training set, which `--reuse-train-set` reproduces.
+quarter of the batch: 8 gradient updates per batch. Fresh instances every epoch.
 
-Batch norm and the ratio: the minibatches are composed once per batch and the old log-likelihoods
-(and old values) scored per minibatch before any update, with the composition its updates use, so
-that the ratio is exactly 1 at each minibatch's first update.
+Batch norm and the ratio: the minibatches are composed once per batch and each is sampled in a
+forward pass of its own (its old values likewise), so the sampler's log-likelihood is the old one
+under the batch-norm statistics its updates use: the ratio is 1 (to float32 rounding) at each
+minibatch's first update.
+
+`--rl4co` runs RL4CO's PPO instead (README: RL4CO behaviour): the whole batch sampled in one pass,
+the advantage recomputed in every minibatch with the current critic, the critic's encoder a copy of
+the actor's, max_grad_norm 0.5, one training set reused every epoch, and under fp16 the clip on the
+loss-scaled gradients.
 
 Usage:
     python ppo.py --env tsp100 --seed 42
@@ -39,7 +44,7 @@ import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-from common import (AttentionModel, Encoder, check_writable_dir, evaluate, generate, index_instances, kool_dataset,
+from common import (AttentionModel, Decoded, Encoder, check_writable_dir, evaluate, generate, index_instances, kool_dataset, mean_over_decisions,
                     make_env, resolve_device, rng_state, save_atomic, set_rng_state, tour_cost)
 
 
@@ -88,7 +93,9 @@ class Args:
     max_consecutive_skips: int = 10
     """stop the run after this many updates in a row with a non-finite loss or gradient"""
     compile: bool = False
-    """torch.compile the encoder(s): for CUDA; on a 2-core CPU it was slower (1.30 s vs 1.11 s)"""
+    """torch.compile the encoder(s): meant for CUDA (slower on a small CPU, see the README)"""
+    rl4co: bool = False
+    """run the paper's RL4CO configuration where it differs from the textbook algorithm (README: RL4CO behaviour)"""
 
     # Algorithm specific arguments
     update_epochs: int = 2
@@ -104,7 +111,15 @@ class Args:
     critic_hidden: int = 512
     """hidden units of the critic's value head"""
     reuse_train_set: bool = False
-    """reproduce RL4CO: draw one set of train_size instances and train on it every epoch"""
+    """reproduce RL4CO: draw one set of train_size instances and train on it every epoch (on with --rl4co)"""
+    rl4co_full_batch_rollout: bool = False
+    """reproduce RL4CO: sample the whole batch in one pass, old log-likelihoods from it (batch-norm stats no update sees)"""
+    rl4co_minibatch_advantage: bool = False
+    """reproduce RL4CO: recompute A = V(x) - C(tau) in every minibatch with the current critic"""
+    rl4co_critic_from_actor: bool = False
+    """reproduce RL4CO: the critic's encoder starts as a copy of the actor's encoder"""
+    rl4co_clip_scaled_gradients: bool = False
+    """reproduce RL4CO's manual optimization under fp16: clip the loss-scaled gradients (no unscale first)"""
 
     # to be filled in runtime
     num_minibatches: int = 0
@@ -158,6 +173,10 @@ class Critic(nn.Module):
         return self.head(self.encoder(instance)).mean(dim=(1, 2)).float()  # (B, n, 1) -> (B,)
 
 
+# fp16: the GradScaler halves its scale (from 2**16) at each overflow; below 1 it has given up.
+MIN_LOSS_SCALE = 1.0
+
+
 def fail(message: str):
     """Bad input: one line on stderr, exit status 2, before any work."""
     print(f"error: {message}", file=sys.stderr)
@@ -178,10 +197,10 @@ if __name__ == "__main__":
         if resumed.get("script") != script:
             fail(f"--resume {args.resume} is a run of {resumed.get('script')}, not {script}: resume it with that script")
         args = tyro.cli(Args, default=Args(**{**saved_args, "resume": args.resume}))
-        for name in ("env", "n_layers", "n_heads", "embed_dim", "normalization", "critic_hidden"):
+        for name in ("env", "train_size", "batch_size", "n_layers", "n_heads", "embed_dim", "normalization", "critic_hidden"):
             if getattr(args, name) != saved_args[name]:
                 fail(f"--{name.replace('_', '-')} {getattr(args, name)} does not match the run in --resume {args.resume}, "
-                     f"which has {saved_args[name]}: a resumed run keeps its env and model size")
+                     f"which has {saved_args[name]}: a resumed run keeps its env, epoch and model size")
     try:
         env = make_env(args.env)
         device, amp_dtype = resolve_device(args.device, args.dtype)
@@ -200,6 +219,10 @@ if __name__ == "__main__":
         fail(f"--embed-dim {args.embed_dim} is invalid with --n-heads {args.n_heads}: expected a multiple of it")
     if not args.lr >= 0 or not args.max_grad_norm > 0:
         fail(f"--lr {args.lr} / --max-grad-norm {args.max_grad_norm} are invalid: expected lr >= 0 and max-grad-norm > 0")
+    if args.rl4co:  # the paper's RL4CO runs (README: RL4CO behaviour); RL4CO's PPO clips at 0.5
+        args.reuse_train_set = args.rl4co_full_batch_rollout = args.rl4co_minibatch_advantage = True
+        args.rl4co_critic_from_actor = args.rl4co_clip_scaled_gradients = True
+        args.max_grad_norm = 0.5
     # Algorithm specific checks
     if args.update_epochs < 1:
         fail(f"--update-epochs {args.update_epochs} is invalid: expected an integer >= 1")
@@ -236,6 +259,8 @@ if __name__ == "__main__":
     if args.compile:
         policy.encoder.compile()  # in place: checkpoints keep the plain parameter names
     critic = Critic(env, args.embed_dim, args.n_layers, args.n_heads, args.normalization, args.critic_hidden).to(device)
+    if args.rl4co_critic_from_actor:
+        critic.encoder.load_state_dict(policy.encoder.state_dict())
     if args.compile:
         critic.encoder.compile()
     parameters = list(policy.parameters()) + list(critic.parameters())
@@ -248,7 +273,7 @@ if __name__ == "__main__":
     train_set = generate(env, args.train_size, device, generator) if args.reuse_train_set else None
 
     # Loop state; a resumed run takes it, the weights and every random state from last.pt.
-    loop = {"epoch": 0, "batch": 0, "gradient_updates": 0, "instances": 0, "skipped_updates": 0,
+    loop = {"epoch": 0, "batch": 0, "gradient_updates": 0, "instances": 0, "skipped_updates": 0, "scaler_skips": 0,
             "best_val_cost": math.inf, "best_epoch": -1, "wall_time_s": 0.0, "epoch_costs": []}
     if resumed:
         policy.load_state_dict(resumed["model"])
@@ -258,6 +283,7 @@ if __name__ == "__main__":
         loop = resumed["loop"]
         set_rng_state(resumed["rng"], generator)
     gradient_updates, instances, skipped_updates = loop["gradient_updates"], loop["instances"], loop["skipped_updates"]
+    scaler_skips = loop.get("scaler_skips", 0)
     best_val_cost, best_epoch, epoch_costs = loop["best_val_cost"], loop["best_epoch"], loop["epoch_costs"]
     # purge_step hides the batch scalars a killed run logged after its last checkpoint.
     writer = SummaryWriter(run_path, purge_step=instances + 1 if resumed else None)
@@ -266,7 +292,7 @@ if __name__ == "__main__":
     def training_state(next_epoch, next_batch):
         """Everything a resumed run needs to continue exactly where this one stands."""
         state = {"epoch": next_epoch, "batch": next_batch, "gradient_updates": gradient_updates, "instances": instances,
-                "skipped_updates": skipped_updates, "best_val_cost": best_val_cost, "best_epoch": best_epoch,
+                "skipped_updates": skipped_updates, "scaler_skips": scaler_skips, "best_val_cost": best_val_cost, "best_epoch": best_epoch,
                 "wall_time_s": loop_start_wall + time.time() - start_time, "epoch_costs": epoch_costs}
         return {"model": policy.state_dict(), "critic": critic.state_dict(), "args": asdict(args), "script": script, "epoch": next_epoch - (next_batch == 0),
                 "gradient_updates": gradient_updates, "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
@@ -300,47 +326,65 @@ if __name__ == "__main__":
             else:
                 instance = generate(env, batch_size, device, generator)
 
-            # ROLLOUT: one sample per instance at T = 1, without gradients
-            with torch.no_grad(), autocast():
-                actions = policy(instance, "sample", need_log_likelihood=False).actions  # (B, 1, T)
-            cost = tour_cost(env, instance, actions)[:, 0]  # (B,)
-
-            # OLD LOG-LIKELIHOODS AND VALUES: score each minibatch before any update, with the
-            # composition its updates will use, so batch-norm statistics match (ratio exactly 1).
-            minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)
+            # ROLLOUT: one sample per instance at T = 1, without gradients, one minibatch at a time.
+            # In train mode batch norm normalizes with the statistics of the instances in one forward
+            # pass, so each minibatch is sampled in a pass of its own: the sampler's log-likelihood
+            # is then the old log-likelihood of the ratio, under the same statistics its updates
+            # score it with. (--rl4co: one pass over the whole batch, as in RL4CO.)
+            minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)  # (b,) each
             mb_instances = [index_instances(instance, mb) for mb in minibatches]  # gathered once for K epochs
-            old_log_likelihood, old_value = torch.empty_like(cost), torch.empty_like(cost)  # (B,), (B,)
             with torch.no_grad(), autocast():
-                for mb, mb_instance in zip(minibatches, mb_instances):
-                    old_log_likelihood[mb] = policy(mb_instance, actions=actions[mb]).log_likelihood[:, 0]
-                    old_value[mb] = critic(mb_instance)  # (b,)
+                if args.rl4co_full_batch_rollout:
+                    full = policy(instance, "sample")  # (B, 1, T), (B, 1)
+                    samples = [Decoded(full.actions[mb], full.log_likelihood[mb]) for mb in minibatches]
+                else:
+                    samples = [policy(mb_instance, "sample") for mb_instance in mb_instances]
+                # Old values likewise minibatch by minibatch: the critic has batch norm too.
+                old_value = torch.cat([critic(mb_instance) for mb_instance in mb_instances])  # (B,)
+            # Batch tensors hold the minibatches one after the other: minibatch j is rows[j].
+            rows = torch.arange(batch_size, device=device).tensor_split(args.num_minibatches)
+            cost = torch.cat([tour_cost(env, mb_instance, sample.actions)[:, 0]
+                              for mb_instance, sample in zip(mb_instances, samples)])  # (B,)
+            old_log_likelihood = torch.cat([sample.log_likelihood[:, 0] for sample in samples])  # (B,)
 
-            # ADVANTAGES over the full batch, before minibatching
+            # ADVANTAGES over the full batch, with the critic as it was before the updates
             advantage = ppo_advantage(cost, old_value)  # (B,)
 
             # UPDATE: K inner epochs over the same minibatches, in a fresh order each time
             stats = defaultdict(list)
             for update_epoch in range(args.update_epochs):
                 for j in torch.randperm(args.num_minibatches).tolist():
-                    mb, mb_instance = minibatches[j], mb_instances[j]
+                    mb, mb_instance = rows[j], mb_instances[j]
                     with autocast():
-                        out = policy(mb_instance, actions=actions[mb])
+                        out = policy(mb_instance, actions=samples[j].actions)
                         value = critic(mb_instance)  # (b,)
+                    # RL4CO: the advantage from the current critic, after the updates so far.
+                    mb_advantage = ppo_advantage(cost[mb], value) if args.rl4co_minibatch_advantage else advantage[mb]
                     loss, policy_loss, value_loss, approx_kl, clipfrac = ppo_loss(
-                        out.log_likelihood[:, 0], old_log_likelihood[mb], advantage[mb], value, cost[mb],
+                        out.log_likelihood[:, 0], old_log_likelihood[mb], mb_advantage, value, cost[mb],
                         out.entropy[:, 0], args.clip_coef, args.vf_coef, args.ent_coef)
                     optimizer.zero_grad(set_to_none=True)
                     scaler.scale(loss).backward()
-                    scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
+                    if not args.rl4co_clip_scaled_gradients:
+                        scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
                     grad_norm = torch.nn.utils.clip_grad_norm_(parameters, args.max_grad_norm)
                     # A non-finite loss or gradient skips the step instead of poisoning the weights (one host
-                    # sync per update). An fp16 overflow is the GradScaler's business: it skips the step and
-                    # lowers its scale, which is neither a gradient update nor a failure.
+                    # sync per update). Under fp16 a finite loss with non-finite gradients is an overflow: the
+                    # GradScaler skips the step and halves its scale; counted apart, and fatal once the scale
+                    # has collapsed (then the gradients are not finite at any scale).
                     if torch.isfinite(loss) and torch.isfinite(grad_norm):
                         scaler.step(optimizer)  # optimizer.step() at the current loss scale
                         gradient_updates += 1
                         skips_in_a_row = 0
-                    elif not (scaler.is_enabled() and torch.isfinite(loss)):
+                    elif scaler.is_enabled() and torch.isfinite(loss):
+                        if args.rl4co_clip_scaled_gradients:
+                            scaler.unscale_(optimizer)  # records the overflow, as scaler.step would, for scaler.update()
+                        scaler_skips += 1
+                        if scaler.get_scale() < MIN_LOSS_SCALE:
+                            sys.exit(f"error: the fp16 loss scale fell below {MIN_LOSS_SCALE:g} after {scaler_skips} overflow skips "
+                                     f"(epoch {epoch}, batch {batch_idx}): the gradients are not finite at any scale; stopping. "
+                                     f"last.pt and best.pt hold the last good epoch. Try --dtype bf16 or fp32, or a lower --lr.")
+                    else:
                         skipped_updates, skips_in_a_row = skipped_updates + 1, skips_in_a_row + 1
                         if skips_in_a_row >= args.max_consecutive_skips:
                             sys.exit(f"error: {skips_in_a_row} updates in a row had a non-finite loss or gradient (epoch {epoch}, "
@@ -349,7 +393,7 @@ if __name__ == "__main__":
                     scaler.update()
 
                     for key, scalar in [("policy_loss", policy_loss), ("value_loss", value_loss), ("grad_norm", grad_norm),
-                                       ("approx_kl", approx_kl), ("clipfrac", clipfrac), ("entropy", out.entropy.mean())]:
+                                       ("approx_kl", approx_kl), ("clipfrac", clipfrac), ("entropy", mean_over_decisions(out.entropy, out.decisions))]:
                         stats[key].append(scalar.detach())
             instances += batch_size
 
@@ -358,6 +402,7 @@ if __name__ == "__main__":
             writer.add_scalar("charts/cost", epoch_costs[-1], instances)
             writer.add_scalar("charts/gradient_updates", gradient_updates, instances)
             writer.add_scalar("charts/skipped_updates", skipped_updates, instances)
+            writer.add_scalar("charts/scaler_skips", scaler_skips, instances)
             writer.add_scalar("charts/instances", instances, instances)
             writer.add_scalar("charts/temperature", 1.0, instances)
             writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], instances)
@@ -380,6 +425,7 @@ if __name__ == "__main__":
         val_cost = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
         writer.add_scalar("val/cost", val_cost, epoch)
         writer.add_scalar("val/cost_vs_updates", val_cost, gradient_updates)
+        writer.add_scalar("charts/wall_time_s", loop_start_wall + time.time() - start_time, epoch)  # x-axis of cost vs time
         if val_cost < best_val_cost:
             best_val_cost, best_epoch = val_cost, epoch
             save_atomic({"model": policy.state_dict(), "critic": critic.state_dict(), "args": asdict(args), "script": script, "epoch": epoch,
@@ -400,7 +446,7 @@ if __name__ == "__main__":
     wall_time = loop_start_wall + time.time() - start_time
     result = {"env": env.name, "algorithm": args.exp_name, "seed": args.seed, "best_epoch": best["epoch"],
               "best_val_cost": best["val_cost"], "test_cost": test_cost, "gradient_updates": gradient_updates,
-              "skipped_updates": skipped_updates, "instances": instances, "wall_time_s": wall_time, "args": asdict(args)}
+              "skipped_updates": skipped_updates, "scaler_skips": scaler_skips, "instances": instances, "wall_time_s": wall_time, "args": asdict(args)}
     with open(os.path.join(run_path, "result.json"), "w") as f:
         json.dump(result, f, indent=2)
     print(f"{env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} (best epoch {best['epoch']}, "

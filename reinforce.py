@@ -6,7 +6,10 @@ One sampled solution per instance; advantage = C_greedy(x) - C(tau), where C_gre
 frozen copy of the policy decoding greedily. During the first `bl_warmup_epochs` the baseline is
 blended with an exponential moving average of the batch cost (beta 0.8; epoch 0 uses it alone). At
 each epoch end the policy replaces the frozen copy if it is better on a baseline evaluation set by a
-one-sided paired t-test (p < 0.05). One gradient update per batch.
+one-sided paired t-test (p < 0.05); the evaluation sets come from a generator of their own, so the
+training instances are those of the other four scripts for the same seed. One gradient update per
+batch. `--rl4co` leaves the policy in eval mode after epoch 0, as RL4CO's rollout baseline does
+(batch-norm statistics frozen; README: RL4CO behaviour).
 
 Usage:
     python reinforce.py --env tsp100 --seed 42
@@ -30,8 +33,8 @@ import torch
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-from common import (AttentionModel, check_writable_dir, evaluate, generate, kool_dataset, make_env, resolve_device, rng_state,
-                    save_atomic, set_rng_state, tour_cost)
+from common import (AttentionModel, check_writable_dir, evaluate, generate, kool_dataset, make_env, mean_over_decisions,
+                    resolve_device, rng_state, save_atomic, set_rng_state, tour_cost)
 
 
 @dataclass
@@ -79,7 +82,9 @@ class Args:
     max_consecutive_skips: int = 10
     """stop the run after this many updates in a row with a non-finite loss or gradient"""
     compile: bool = False
-    """torch.compile the encoder(s): for CUDA; on a 2-core CPU it was slower (1.30 s vs 1.11 s)"""
+    """torch.compile the encoder(s): meant for CUDA (slower on a small CPU, see the README)"""
+    rl4co: bool = False
+    """run the paper's RL4CO configuration where it differs from the textbook algorithm (README: RL4CO behaviour)"""
 
     # Algorithm specific arguments
     bl_warmup_epochs: int = 1
@@ -91,7 +96,7 @@ class Args:
     bl_eval_size: int = 10_000
     """fresh instances on which the policy and the baseline policy are compared each epoch"""
     rl4co_eval_mode: bool = False
-    """reproduce RL4CO: after epoch 0 train with the policy in eval mode (batch-norm stats frozen)"""
+    """reproduce RL4CO: after epoch 0 train with the policy in eval mode (batch-norm stats frozen); on with --rl4co"""
 
     # to be filled in runtime
     num_batches_per_epoch: int = 0
@@ -142,15 +147,19 @@ def one_sided_paired_ttest(candidate: torch.Tensor, baseline: torch.Tensor):
 class RolloutBaseline:
     """Frozen greedy policy + its costs on an evaluation set; replaced when the policy beats it."""
 
-    def __init__(self, policy, env, args, generator, device, amp_dtype, state=None):
-        self.env, self.args, self.generator, self.device, self.amp_dtype = env, args, generator, device, amp_dtype
+    def __init__(self, policy, env, args, device, amp_dtype, state=None):
+        self.env, self.args, self.device, self.amp_dtype = env, args, device, amp_dtype
+        # Its own generator: the evaluation sets do not consume the training generator, so for the
+        # same seed REINFORCE trains on the same instances as the other four scripts.
+        self.generator = torch.Generator(device).manual_seed(args.seed + 1)
         self.ema = None
         if state is None:
             self.update(policy)
-        else:  # resuming: the saved frozen policy, evaluation set and costs
+        else:  # resuming: the saved frozen policy, evaluation set, costs and generator
             self.policy = copy.deepcopy(policy).eval().requires_grad_(False)
             self.policy.load_state_dict(state["policy"])
             self.eval_set, self.eval_costs, self.ema = state["eval_set"], state["eval_costs"], state["ema"]
+            self.generator.set_state(state["generator"])
 
     def update(self, policy):
         self.policy = copy.deepcopy(policy).eval().requires_grad_(False)
@@ -183,7 +192,11 @@ class RolloutBaseline:
 
     def state_dict(self):
         return {"policy": self.policy.state_dict(), "eval_set": self.eval_set, "eval_costs": self.eval_costs,
-                "ema": self.ema}
+                "ema": self.ema, "generator": self.generator.get_state()}
+
+
+# fp16: the GradScaler halves its scale (from 2**16) at each overflow; below 1 it has given up.
+MIN_LOSS_SCALE = 1.0
 
 
 def fail(message: str):
@@ -206,10 +219,10 @@ if __name__ == "__main__":
         if resumed.get("script") != script:
             fail(f"--resume {args.resume} is a run of {resumed.get('script')}, not {script}: resume it with that script")
         args = tyro.cli(Args, default=Args(**{**saved_args, "resume": args.resume}))
-        for name in ("env", "n_layers", "n_heads", "embed_dim", "normalization"):
+        for name in ("env", "train_size", "batch_size", "n_layers", "n_heads", "embed_dim", "normalization"):
             if getattr(args, name) != saved_args[name]:
                 fail(f"--{name.replace('_', '-')} {getattr(args, name)} does not match the run in --resume {args.resume}, "
-                     f"which has {saved_args[name]}: a resumed run keeps its env and model size")
+                     f"which has {saved_args[name]}: a resumed run keeps its env, epoch and model size")
     try:
         env = make_env(args.env)
         device, amp_dtype = resolve_device(args.device, args.dtype)
@@ -228,6 +241,8 @@ if __name__ == "__main__":
         fail(f"--embed-dim {args.embed_dim} is invalid with --n-heads {args.n_heads}: expected a multiple of it")
     if not args.lr >= 0 or not args.max_grad_norm > 0:
         fail(f"--lr {args.lr} / --max-grad-norm {args.max_grad_norm} are invalid: expected lr >= 0 and max-grad-norm > 0")
+    if args.rl4co:  # the paper's RL4CO runs (README: RL4CO behaviour)
+        args.rl4co_eval_mode = True
     # Algorithm specific checks
     if args.bl_eval_size < 1:
         fail(f"--bl-eval-size {args.bl_eval_size} is invalid: expected an integer >= 1")
@@ -257,10 +272,10 @@ if __name__ == "__main__":
     # fp16 needs loss scaling against gradient underflow; bf16 and fp32 do not.
     scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
     autocast = lambda: torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None)  # noqa: E731
-    baseline = RolloutBaseline(policy, env, args, generator, device, amp_dtype, resumed and resumed["baseline"])
+    baseline = RolloutBaseline(policy, env, args, device, amp_dtype, resumed and resumed["baseline"])
 
     # Loop state; a resumed run takes it, the weights and every random state from last.pt.
-    loop = {"epoch": 0, "batch": 0, "gradient_updates": 0, "instances": 0, "skipped_updates": 0,
+    loop = {"epoch": 0, "batch": 0, "gradient_updates": 0, "instances": 0, "skipped_updates": 0, "scaler_skips": 0,
             "best_val_cost": math.inf, "best_epoch": -1, "wall_time_s": 0.0, "epoch_costs": []}
     if resumed:
         policy.load_state_dict(resumed["model"])
@@ -269,6 +284,7 @@ if __name__ == "__main__":
         loop = resumed["loop"]
         set_rng_state(resumed["rng"], generator)
     gradient_updates, instances, skipped_updates = loop["gradient_updates"], loop["instances"], loop["skipped_updates"]
+    scaler_skips = loop.get("scaler_skips", 0)
     best_val_cost, best_epoch, epoch_costs = loop["best_val_cost"], loop["best_epoch"], loop["epoch_costs"]
     # purge_step hides the batch scalars a killed run logged after its last checkpoint.
     writer = SummaryWriter(run_path, purge_step=instances + 1 if resumed else None)
@@ -277,7 +293,7 @@ if __name__ == "__main__":
     def training_state(next_epoch, next_batch):
         """Everything a resumed run needs to continue exactly where this one stands."""
         state = {"epoch": next_epoch, "batch": next_batch, "gradient_updates": gradient_updates, "instances": instances,
-                "skipped_updates": skipped_updates, "best_val_cost": best_val_cost, "best_epoch": best_epoch,
+                "skipped_updates": skipped_updates, "scaler_skips": scaler_skips, "best_val_cost": best_val_cost, "best_epoch": best_epoch,
                 "wall_time_s": loop_start_wall + time.time() - start_time, "epoch_costs": epoch_costs}
         return {"model": policy.state_dict(), "args": asdict(args), "script": script, "epoch": next_epoch - (next_batch == 0),
                 "gradient_updates": gradient_updates, "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
@@ -313,24 +329,31 @@ if __name__ == "__main__":
                 with torch.no_grad():
                     actions = policy.decode(instance, cache.detach(), "sample",
                                             need_log_likelihood=False).actions  # (B, 1, T)
-                log_likelihood, entropy = policy.score(instance, cache, actions)  # (B, 1), (B, 1, T)
+                scored = policy.score(instance, cache, actions)  # log-likelihood (B, 1), entropy (B, 1, T)
             cost = tour_cost(env, instance, actions)[:, 0]  # (B,)
 
             # ADVANTAGE AND UPDATE
             baseline_cost = baseline(instance, cost, epoch)  # (B,) or scalar
-            loss, advantage = reinforce_loss(cost, baseline_cost, log_likelihood[:, 0])
+            loss, advantage = reinforce_loss(cost, baseline_cost, scored.log_likelihood[:, 0])
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
             grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), args.max_grad_norm)
             # A non-finite loss or gradient skips the step instead of poisoning the weights (one host
-            # sync per update). An fp16 overflow is the GradScaler's business: it skips the step and
-            # lowers its scale, which is neither a gradient update nor a failure.
+            # sync per update). Under fp16 a finite loss with non-finite gradients is an overflow: the
+            # GradScaler skips the step and halves its scale; counted apart, and fatal once the scale
+            # has collapsed (then the gradients are not finite at any scale).
             if torch.isfinite(loss) and torch.isfinite(grad_norm):
                 scaler.step(optimizer)  # optimizer.step() at the current loss scale
                 gradient_updates += 1
                 skips_in_a_row = 0
-            elif not (scaler.is_enabled() and torch.isfinite(loss)):
+            elif scaler.is_enabled() and torch.isfinite(loss):
+                scaler_skips += 1
+                if scaler.get_scale() < MIN_LOSS_SCALE:
+                    sys.exit(f"error: the fp16 loss scale fell below {MIN_LOSS_SCALE:g} after {scaler_skips} overflow skips "
+                             f"(epoch {epoch}, batch {batch_idx}): the gradients are not finite at any scale; stopping. "
+                             f"last.pt and best.pt hold the last good epoch. Try --dtype bf16 or fp32, or a lower --lr.")
+            else:
                 skipped_updates, skips_in_a_row = skipped_updates + 1, skips_in_a_row + 1
                 if skips_in_a_row >= args.max_consecutive_skips:
                     sys.exit(f"error: {skips_in_a_row} updates in a row had a non-finite loss or gradient (epoch {epoch}, "
@@ -344,6 +367,7 @@ if __name__ == "__main__":
             writer.add_scalar("charts/cost", epoch_costs[-1], instances)
             writer.add_scalar("charts/gradient_updates", gradient_updates, instances)
             writer.add_scalar("charts/skipped_updates", skipped_updates, instances)
+            writer.add_scalar("charts/scaler_skips", scaler_skips, instances)
             writer.add_scalar("charts/instances", instances, instances)
             writer.add_scalar("charts/temperature", 1.0, instances)
             writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], instances)
@@ -351,7 +375,7 @@ if __name__ == "__main__":
             writer.add_scalar("losses/policy_loss", loss.item(), instances)
             writer.add_scalar("losses/grad_norm", grad_norm.item(), instances)
             writer.add_scalar("losses/advantage_std", advantage.std().item() if batch_size > 1 else 0.0, instances)
-            writer.add_scalar("losses/entropy", entropy.mean().item(), instances)
+            writer.add_scalar("losses/entropy", mean_over_decisions(scored.entropy, scored.decisions).item(), instances)
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), instances)
             if stop_signals:
@@ -367,6 +391,7 @@ if __name__ == "__main__":
         val_cost = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
         writer.add_scalar("val/cost", val_cost, epoch)
         writer.add_scalar("val/cost_vs_updates", val_cost, gradient_updates)
+        writer.add_scalar("charts/wall_time_s", loop_start_wall + time.time() - start_time, epoch)  # x-axis of cost vs time
         bl_info = baseline.epoch_callback(policy)
         for key, value in bl_info.items():
             writer.add_scalar(f"baseline/{key}", value, epoch)
@@ -391,7 +416,7 @@ if __name__ == "__main__":
     wall_time = loop_start_wall + time.time() - start_time
     result = {"env": env.name, "algorithm": args.exp_name, "seed": args.seed, "best_epoch": best["epoch"],
               "best_val_cost": best["val_cost"], "test_cost": test_cost, "gradient_updates": gradient_updates,
-              "skipped_updates": skipped_updates, "instances": instances, "wall_time_s": wall_time, "args": asdict(args)}
+              "skipped_updates": skipped_updates, "scaler_skips": scaler_skips, "instances": instances, "wall_time_s": wall_time, "args": asdict(args)}
     with open(os.path.join(run_path, "result.json"), "w") as f:
         json.dump(result, f, indent=2)
     print(f"{env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} (best epoch {best['epoch']}, "

@@ -20,25 +20,13 @@ import time
 
 import torch
 
-from common import AttentionModel, check_tours, index_instances, instances_to, kool_dataset, make_env, tour_cost
+from common import (AttentionModel, check_tours, dihedral8, index_instances, instances_to, kool_dataset, make_env,
+                    tour_cost)
 
 # Mean optimal / near-optimal cost on Kool et al.'s 10K test sets (seed 1234), their Table 1.
 PUBLISHED_REFERENCE = {"tsp20": ("Concorde", 3.84), "tsp50": ("Concorde", 5.70), "tsp100": ("Concorde", 7.76),
                        "cvrp20": ("LKH-3", 6.14), "cvrp50": ("LKH-3", 10.38), "cvrp100": ("LKH-3", 15.65)}
 MODES = ["greedy", "multistart", "aug", "aug_multistart", "sample"]
-
-
-def dihedral8(instance: dict) -> dict:
-    """The 8 symmetries of the unit square applied to every instance: (8 * B, ...), transform-major.
-
-    They are isometries, so a tour has the same length on all 8; the policy sees 8 different inputs.
-    """
-    x, y = instance["locs"][..., :1], instance["locs"][..., 1:]
-    variants = [(x, y), (y, x), (1 - x, y), (y, 1 - x), (x, 1 - y), (1 - y, x), (1 - x, 1 - y), (1 - y, 1 - x)]
-    out = {"locs": torch.cat([torch.cat(v, dim=-1) for v in variants], dim=0)}  # (8B, n, 2)
-    if "demand" in instance:
-        out["demand"] = instance["demand"].repeat(8, 1)  # (8B, n)
-    return out
 
 
 @torch.no_grad()
@@ -63,7 +51,7 @@ def load_policy(path: str, device) -> AttentionModel:
     checkpoint = torch.load(path, map_location=device, weights_only=True)
     args = checkpoint["args"]
     policy = AttentionModel(make_env(args["env"]), args["embed_dim"], args["n_layers"], args["n_heads"],
-                            normalization=args["normalization"])
+                            normalization=args["normalization"], graph_context=args.get("graph_context", True))
     policy.load_state_dict(checkpoint["model"])
     return policy.to(device).eval()
 

@@ -4,6 +4,7 @@
     python -m benchmarks.grid                                     # all of them (GPU: days)
     python -m benchmarks.grid --only algo=grpo,pomo env=tsp100    # a subset
     python -m benchmarks.grid --scale cpu                         # the same grid at CPU size (about an hour)
+    python -m benchmarks.grid --rl4co                             # the paper's RL4CO configuration (runs/grid_rl4co)
     python -m benchmarks.report runs/grid                         # then the tables and figures
 
 The grid: 5 algorithms x {tsp50, tsp100, cvrp50, cvrp100} x seeds {42, 123} at 100 epochs (Table 1),
@@ -13,7 +14,9 @@ of 100 GRPO epochs). `--scale cpu` keeps the structure with tsp20/cvrp20 in plac
 
 Each run goes to `<root>/<env>__<algo>__s<seed>__e<epochs>/` (given to the script as --run-dir; the
 script makes its run folder inside). A run whose `result.json` exists is skipped; one that has a
-`last.pt` but no result (interrupted) is resumed with --resume.
+`last.pt` but no result (interrupted) is resumed with --resume. `--rl4co` passes --rl4co to every
+script (README: RL4CO behaviour) and keeps its runs in a root of their own, so the report of a root
+shows one configuration.
 """
 
 import argparse
@@ -78,13 +81,13 @@ def status(root: str, run: Run):
     return "new", None
 
 
-def command(root: str, run: Run, scale: str):
+def command(root: str, run: Run, scale: str, rl4co: bool = False):
     state, folder = status(root, run)
     if state == "done":
         return None
     if state == "resume":
         return [sys.executable, os.path.join(ROOT, f"{run.algo}.py"), "--resume", folder, "--epochs", str(run.epochs)]
-    flags = list(SCALES[scale]["flags"])
+    flags = list(SCALES[scale]["flags"]) + (["--rl4co"] if rl4co else [])
     if run.algo == "reinforce" and scale == "cpu":
         flags += ["--bl-eval-size", "1000"]
     return [sys.executable, os.path.join(ROOT, f"{run.algo}.py"), "--env", run.env, "--seed", str(run.seed),
@@ -97,11 +100,13 @@ def main():
     parser.add_argument("--scale", choices=sorted(SCALES), default="paper")
     parser.add_argument("--only", nargs="*", default=[], help="filters like algo=grpo,pomo env=tsp100 seed=42")
     parser.add_argument("--dry-run", action="store_true", help="print what would run and stop")
+    parser.add_argument("--rl4co", action="store_true", help="run every script with --rl4co (the paper's RL4CO setup)")
     opts = parser.parse_args()
-    root = opts.root or os.path.join("runs", "grid" if opts.scale == "paper" else f"grid_{opts.scale}")
+    root = opts.root or os.path.join("runs", ("grid" if opts.scale == "paper" else f"grid_{opts.scale}")
+                                     + ("_rl4co" if opts.rl4co else ""))
     runs = select(grid(opts.scale), opts.only)
     for index, run in enumerate(runs, 1):
-        cmd = command(root, run, opts.scale)
+        cmd = command(root, run, opts.scale, opts.rl4co)
         label = f"[{index}/{len(runs)}] {run.table}: {run.algo} {run.env} seed {run.seed}, {run.epochs} epochs"
         if cmd is None:
             print(f"{label}: done, skipped")

@@ -5,14 +5,20 @@
 
 Reads every `result.json` below the folder and, for the curves, the runs' TensorBoard event files
 (`val/cost` against epochs, `val/cost_vs_updates` against gradient updates).
+- Which configuration the runs used: the textbook defaults or `--rl4co` (the paper's RL4CO setup).
 - Table 1: test cost of the best checkpoint at the grid's base epoch count (the smallest one found),
   mean +- sample std over seeds, lowest mean per column in bold; the paper's value beside ours.
+  POMO has two rows: the best of its G greedy starts (its `test_cost`) and one greedy trajectory
+  (`test_cost_single`), which is what every other row is.
 - Table 2: gradient-update-matched: POMO and REINFORCE at 8x the base epochs against GRPO at the base
-  epochs; and at the base epochs, GRPO's validation cost at the epoch whose gradient-update count is
-  closest to POMO's at the base epochs (from its log, as the paper does).
+  epochs; and at the base epochs, GRPO's validation cost at the first epoch by whose end GRPO has
+  made at least as many gradient updates as POMO made in all its base epochs (from its log; on a
+  tie in distance this is the later epoch, as the paper reads it).
 - Table 3: the epoch of the best checkpoint per method (range over seeds).
-- Figures (need matplotlib, optional): validation cost vs epoch and vs gradient updates, mean +- std
-  band over seeds, one PNG per env and x-axis.
+- Table 4: validation cost against wall-clock training time (`charts/wall_time_s`, per epoch): the
+  best validation cost reached within 1/4, 1/2 and all of the shortest method's training time.
+- Figures (need matplotlib, optional): validation cost vs epoch, vs gradient updates and vs hours of
+  training, mean +- std band over seeds, one PNG per env and x-axis.
 """
 
 import argparse
@@ -45,6 +51,26 @@ PAPER_TABLE3 = {"grpo": ("97-99/100", 8.20), "pomo": ("94-98/100", 8.48), "p3o":
 LITERATURE = {"tsp20": (3.84, 3.85), "tsp50": (5.70, 5.80), "tsp100": (7.76, 8.12),
               "cvrp20": (6.14, 6.40), "cvrp50": (10.38, 10.98), "cvrp100": (15.65, 16.80)}
 
+POMO_FOOTNOTE = (
+    "¹ POMO's `test_cost` is the best of its G greedy trajectories from forced starts; every other row, and "
+    "POMO's single-start row, is one greedy trajectory. The paper's POMO row (one \"greedy\" column for all five "
+    "methods) is most likely RL4CO's logged `test/reward`, which for POMO is the *mean* over its G multi-start "
+    "greedy trajectories (and over 8 augmentations at RL4CO's default `num_augment=8`), not their best: its "
+    "TSP-50 value, 5.90, is worse than a single-trajectory AM's 5.80 (Kool et al.), which a best-of-4 hardly is. "
+    "The source does not settle it: it depends on the metrics the paper's RL4CO config logged (README: RL4CO "
+    "behaviour).")
+
+
+def configuration(runs):
+    """One line: which configuration the runs used (textbook defaults or --rl4co)."""
+    flagged = sum(bool(r["args"].get("rl4co")) for r in runs)
+    if flagged == 0:
+        return f"Configuration: the textbook defaults (all {len(runs)} runs without --rl4co)."
+    if flagged == len(runs):
+        return f"Configuration: the paper's RL4CO setup (all {len(runs)} runs with --rl4co; README: RL4CO behaviour)."
+    return (f"Configuration: MIXED, {flagged} of {len(runs)} runs with --rl4co: the tables mix two setups; "
+            "keep each in a root of its own (benchmarks/grid.py --rl4co does).")
+
 
 def load_runs(root):
     runs = []
@@ -63,7 +89,9 @@ def curves(run_path):
     events.Reload()
     tags = events.Tags()["scalars"]
     get = lambda tag: [(e.step, e.value) for e in events.Scalars(tag)] if tag in tags else []  # noqa: E731
-    return {"epoch": get("val/cost"), "updates": get("val/cost_vs_updates")}
+    hours = dict((epoch, seconds / 3600) for epoch, seconds in get("charts/wall_time_s"))
+    time = [(hours[epoch], cost) for epoch, cost in get("val/cost") if epoch in hours]  # (hours, val)
+    return {"epoch": get("val/cost"), "updates": get("val/cost_vs_updates"), "time": time}
 
 
 def env_key(env):
@@ -82,9 +110,12 @@ def fmt(values, bold=False):
 
 def table1(runs, base_epochs, envs):
     cells = defaultdict(list)  # (algo, env) -> test costs over seeds
+    single = defaultdict(list)  # POMO: one greedy trajectory, like every other row
     for run in runs:
         if run["epochs"] == base_epochs:
             cells[run["algorithm"], run["env"]].append(run["test_cost"])
+            if "test_cost_single" in run:
+                single[run["algorithm"], run["env"]].append(run["test_cost_single"])
     algos = [a for a in ORDER if any((a, e) in cells for e in envs)]
     best = {e: min((statistics.mean(cells[a, e]), a) for a in algos if (a, e) in cells)[1]
             for e in envs if any((a, e) in cells for a in algos)}
@@ -92,7 +123,10 @@ def table1(runs, base_epochs, envs):
              "", "| method | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
     for algo in algos:
         row = [fmt(cells[algo, e], best.get(e) == algo) if (algo, e) in cells else "–" for e in envs]
-        lines.append(f"| {algo} | " + " | ".join(row) + " |")
+        lines.append(f"| {algo}{' (best of G starts)¹' if algo == 'pomo' else ''} | " + " | ".join(row) + " |")
+        if algo == "pomo" and any(("pomo", e) in single for e in envs):
+            lines.append("| pomo (single start)¹ | " + " | ".join(
+                fmt(single["pomo", e]) if ("pomo", e) in single else "–" for e in envs) + " |")
     lit = [e for e in envs if e in LITERATURE]
     if lit:
         lines.append("| *Concorde / LKH-3 (Kool et al. 2019)* | " + " | ".join(
@@ -111,7 +145,19 @@ def table1(runs, base_epochs, envs):
                 diff = f"{statistics.mean(cells[algo, e]) - paper_mean:+.3f}" if (algo, e) in cells else "–"
                 row += [f"{paper_mean:.2f} ± {paper_std:.2f}", diff]
             lines.append(f"| {algo} | " + " | ".join(row) + " |")
+    if "pomo" in algos:
+        lines += ["", POMO_FOOTNOTE]
     return lines, cells
+
+
+def matched_epoch(updates_curve, epochs, target):
+    """(val cost, epoch, updates) at the first epoch by whose end at least `target` gradient updates
+    were made: GRPO is never granted fewer updates than POMO. Where two epochs are equally far from
+    the target (100 POMO epochs of 391 batches = 39,100 updates; GRPO: 37,536 after epoch 11,
+    40,664 after epoch 12) this picks the later one, epoch 12, as the paper reads it. A log that
+    never reaches the target gives its last epoch."""
+    points = [(cost, epoch, updates) for (updates, cost), epoch in zip(updates_curve, epochs)]
+    return next((p for p in points if p[2] >= target), points[-1])
 
 
 def table2(runs, base_epochs, cells):
@@ -142,9 +188,7 @@ def table2(runs, base_epochs, cells):
         target, picks = statistics.mean(pomo_updates), []
         for run in grpo_runs:
             points = curves(run["path"])
-            (updates, cost), epoch = min(zip(points["updates"], [s for s, _ in points["epoch"]]),
-                                         key=lambda p: abs(p[0][0] - target))
-            picks.append((cost, epoch, updates))
+            picks.append(matched_epoch(points["updates"], [s for s, _ in points["epoch"]], target))
         epochs = sorted({p[1] for p in picks})
         row.append(f"{fmt([p[0] for p in picks])} (val, epoch {'/'.join(str(x) for x in epochs)}, "
                    f"{int(statistics.mean(p[2] for p in picks))} updates)")
@@ -173,6 +217,34 @@ def table3(runs, envs):
     return lines
 
 
+def table4(runs, envs):
+    """Best validation cost reached within a share of the shortest method's training time."""
+    lines = ["### Table 4: validation cost against wall-clock training time (best val cost reached by then, "
+             "mean over seeds)", "", "Times are the runs' own (`charts/wall_time_s`); they compare only runs "
+             "made on the same hardware, one at a time.", "",
+             "| env | method | epochs | total hours | by 1/4 | by 1/2 | by all of the shortest method's time |",
+             "|---|---|---|---|---|---|---|"]
+    for env in envs:
+        groups = defaultdict(list)
+        for run in runs:
+            if run["env"] == env:
+                series = curves(run["path"])["time"]
+                if series:
+                    groups[run["algorithm"], run["epochs"]].append(series)
+        if not groups:
+            continue
+        shortest = min(statistics.mean(s[-1][0] for s in group) for group in groups.values())
+        for (algo, epochs), group in sorted(groups.items(), key=lambda g: (ORDER.index(g[0][0]) if g[0][0] in ORDER
+                                                                           else 9, g[0][1])):
+            cells = []
+            for share in (0.25, 0.5, 1.0):
+                reached = [min((c for h, c in s if h <= share * shortest), default=None) for s in group]
+                cells.append("–" if None in reached else f"{statistics.mean(reached):.3f}")
+            total = statistics.mean(s[-1][0] for s in group)
+            lines.append(f"| {env} | {algo} | {epochs} | {total:.2f} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def figures(runs, out_dir, envs):
     try:
         import matplotlib
@@ -183,7 +255,8 @@ def figures(runs, out_dir, envs):
         return ["(Figures skipped: `pip install matplotlib` to draw them.)"]
     lines, colors = [], {"grpo": "tab:red", "p3o": "tab:orange", "pomo": "tab:blue", "reinforce": "tab:purple",
                          "ppo": "tab:green"}
-    for axis, figure in (("epoch", "fig1"), ("updates", "fig2")):
+    names = {"epoch": "epoch", "updates": "gradient updates", "time": "hours of training"}
+    for axis, figure in (("epoch", "fig1"), ("updates", "fig2"), ("time", "fig3")):
         for env in envs:
             fig, ax = plt.subplots(figsize=(6, 4))
             groups = defaultdict(list)
@@ -194,15 +267,16 @@ def figures(runs, out_dir, envs):
                 length = min(len(s) for s in series)
                 if length == 0:
                     continue
-                x = np.array([p[0] for p in series[0][:length]], dtype=float)
+                # Seeds share epochs and update counts, not times: the time axis is their mean.
+                x = np.array([[p[0] for p in s[:length]] for s in series], dtype=float).mean(0)
                 y = np.array([[p[1] for p in s[:length]] for s in series])
                 mean, std = y.mean(0), y.std(0)
                 ax.plot(x, mean, label=f"{algo} ({epochs} ep.)", color=colors.get(algo),
                         linestyle="-" if epochs == min(r["epochs"] for r in runs) else "--")
                 ax.fill_between(x, mean - std, mean + std, color=colors.get(algo), alpha=0.2)
-            ax.set_xlabel("epoch" if axis == "epoch" else "gradient updates")
+            ax.set_xlabel(names[axis])
             ax.set_ylabel("validation cost (greedy)")
-            ax.set_title(f"{env}: validation cost vs {'epoch' if axis == 'epoch' else 'gradient updates'}")
+            ax.set_title(f"{env}: validation cost vs {names[axis]}")
             ax.legend(fontsize=8)
             name = f"{figure}_{env}.png"
             fig.tight_layout()
@@ -225,8 +299,9 @@ def main():
     base_epochs = min(r["epochs"] for r in runs)
     envs = sorted({r["env"] for r in runs}, key=env_key)
     lines1, cells = table1(runs, base_epochs, envs)
-    text = [f"# Report: {len(runs)} runs in {opts.root}", "", *lines1, "", *table2(runs, base_epochs, cells), "",
-            *table3(runs, envs), "", "### Figures", "", *figures(runs, out_dir, envs), ""]
+    text = [f"# Report: {len(runs)} runs in {opts.root}", "", configuration(runs), "", *lines1, "",
+            *table2(runs, base_epochs, cells), "", *table3(runs, envs), "", *table4(runs, envs), "", "### Figures", "",
+            *figures(runs, out_dir, envs), ""]
     with open(os.path.join(out_dir, "report.md"), "w") as f:
         f.write("\n".join(text))
     print(f"wrote {os.path.join(out_dir, 'report.md')} ({len(runs)} runs)")

@@ -39,7 +39,7 @@ def main():
         with torch.no_grad():
             actions = policy.decode(instance, cache.detach(), need_log_likelihood=False).actions
         t2 = time.perf_counter()
-        log_likelihood, _ = policy.score(instance, cache, actions)
+        log_likelihood = policy.score(instance, cache, actions).log_likelihood
         t3 = time.perf_counter()
         cost = tour_cost(env, instance, actions)[:, 0]
         loss = ((cost - cost.mean()) * log_likelihood[:, 0]).mean()

@@ -8,6 +8,8 @@ import re
 import pytest
 import torch
 
+import common
+from benchmarks import ratio_check
 from common import AttentionModel, generate, make_env, tour_cost
 from grpo import grpo_advantage, grpo_loss, temperature_at
 from helpers import RESULT_KEYS, ROOT, SHARED_TB_KEYS, TINY, read_run, run_in_process, run_script
@@ -70,9 +72,9 @@ def test_ppo_advantage_is_detached_value_minus_cost():
 
 
 def test_temperature_schedule():
-    schedule = [temperature_at(e, 100, 2.0, 1.0, 0.3) for e in (0, 15, 30, 31, 99)]
+    schedule = [temperature_at(e, 30.0, 2.0, 1.0) for e in (0, 15, 30, 31, 99)]  # 0.3 x 100 epochs
     assert schedule == pytest.approx([2.0, 1.5, 1.0, 1.0, 1.0])
-    assert temperature_at(0, 10, 2.0, 1.0, 0.0) == 1.0
+    assert temperature_at(0, 0.0, 2.0, 1.0) == 1.0
 
 
 # -- clipped losses on hand-made ratios ---------------------------------------------------------
@@ -151,14 +153,44 @@ def test_minibatch_composition_changes_batch_norm_log_likelihoods():
 
 @pytest.mark.parametrize("script", ["grpo.py", "p3o.py", "ppo.py"])
 @pytest.mark.parametrize("normalization", ["batch", "instance"])
-def test_ratio_is_exactly_one_without_parameter_change(tmp_path, script, normalization):
+def test_ratio_is_one_without_parameter_change(tmp_path, script, normalization):
     # With lr 0 the parameters never move, so every update sees ratio 1 if and only if the old
-    # log-likelihoods were scored exactly as the update scores the new ones.
+    # log-likelihoods come from the statistics the update scores the new ones with. (Old ones come
+    # from the step-by-step sampler, new ones from the parallel scorer: equal to float32 rounding.)
     _, run_path = run_in_process(script, tmp_path, "--env", "tsp10", *TINY, "--epochs", "1", "--lr", "0",
-                             "--normalization", normalization)
+                                 "--normalization", normalization)
     _, scalars, _, _ = read_run(run_path)
-    assert all(v == 0.0 for _, v in scalars["losses/approx_kl"])
+    assert all(abs(v) < 1e-7 for _, v in scalars["losses/approx_kl"])
     assert all(v == 0.0 for _, v in scalars["losses/clipfrac"])
+
+
+def sampled_and_updated_log_likelihoods(tmp_path, script, *flags):
+    # Batch norm, 6 layers; GRPO and P3O sample at T = 2 in epoch 0, PPO at T = 1.
+    records = ratio_check.sampled_and_updated_log_likelihoods(
+        script, str(tmp_path), "--env", "tsp20", "--n-layers", "6", "--embed-dim", "32", "--n-heads", "4",
+        "--batch-size", "64", "--train-size", "64", "--epochs", "1", "--val-size", "16", "--test-size", "16",
+        "--normalization", "batch", *flags)
+    assert len(records) >= 64  # every trajectory of the batch was sampled and updated on
+    return records
+
+
+@pytest.mark.parametrize("script", ["grpo.py", "p3o.py", "ppo.py"])
+def test_old_log_likelihoods_come_from_the_policy_that_sampled(tmp_path, script):
+    # Every trajectory is sampled under the batch-norm statistics its updates score it with, so the
+    # ratio at lr 0 compares a trajectory with the very policy that drew it.
+    records = sampled_and_updated_log_likelihoods(tmp_path, script)
+    updates_per_trajectory = 2  # K = 2 inner epochs, each minibatch once per inner epoch
+    assert all(len(updated) == updates_per_trajectory for _, updated in records.values())
+    worst = max(abs(s - u) for s, updated in records.values() for u in updated)
+    assert worst < 1e-4
+
+
+@pytest.mark.parametrize("script", ["grpo.py", "ppo.py"])
+def test_rl4co_samples_the_full_batch_under_other_statistics(tmp_path, script):
+    # --rl4co reproduces RL4CO: one sampling pass over the whole batch, minibatch updates.
+    records = sampled_and_updated_log_likelihoods(tmp_path, script, "--rl4co")
+    gaps = [abs(s - u) for s, updated in records.values() for u in updated]
+    assert sum(gaps) / len(gaps) > 1e-3
 
 
 # -- one real update lowers the loss it optimises -----------------------------------------------
@@ -261,3 +293,35 @@ def test_pomo_with_every_node_as_a_start(tmp_path, env):
     result, scalars, _, _ = read_run(run_path)
     assert result["args"]["num_starts"] == 10 and result["args"]["epochs"] == 1
     assert result["gradient_updates"] == 4 and "val/cost_single" in scalars
+
+
+# -- --rl4co: the paper's RL4CO configuration ---------------------------------------------------
+
+def test_pomo_rl4co_takes_rl4cos_pomo_defaults_and_the_papers_four_starts(tmp_path):
+    from benchmarks.evaluate import load_policy
+
+    _, run_path = run_in_process("pomo.py", tmp_path, "--env", "tsp10", *TINY, "--rl4co")
+    result, _, best, _ = read_run(run_path)
+    args = result["args"]
+    assert (args["normalization"], args["graph_context"], args["augment"], args["num_starts"]) == ("instance", False,
+                                                                                                    True, 4)
+    assert not any(name.startswith("project_graph") for name in best["model"])  # no graph context in the query
+    policy = load_policy(os.path.join(run_path, "best.pt"), "cpu")
+    test_set = common.kool_dataset(make_env("tsp10"), "test", 64)
+    augmented = common.evaluate(policy, test_set, 64, num_starts=4, augment=True)
+    assert augmented.mean().item() == pytest.approx(result["test_cost"], abs=1e-5)  # test = x8 augmented multi-start
+    assert (augmented <= common.evaluate(policy, test_set, 64, num_starts=4) + 1e-6).all()
+
+
+def test_ppo_rl4co_critic_starts_from_the_actors_encoder(tmp_path):
+    _, run_path = run_in_process("ppo.py", tmp_path, "--env", "tsp10", *TINY, "--epochs", "1", "--lr", "0", "--rl4co")
+    result, _, _, last = read_run(run_path)
+    args = result["args"]
+    assert args["max_grad_norm"] == 0.5 and args["reuse_train_set"] and args["rl4co_minibatch_advantage"]
+    actor = {k[len("encoder."):]: v for k, v in last["model"].items() if k.startswith("encoder.")}
+    critic = {k[len("encoder."):]: v for k, v in last["critic"].items() if k.startswith("encoder.")}
+    weights = [k for k in actor if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert weights and all(torch.equal(actor[k], critic[k]) for k in weights)  # lr 0: still the copy
+    _, default_path = run_in_process("ppo.py", tmp_path / "d", "--env", "tsp10", *TINY, "--epochs", "1", "--lr", "0")
+    default_critic = read_run(default_path)[3]["critic"]
+    assert not torch.equal(default_critic["encoder.init_embed.weight"], last["model"]["encoder.init_embed.weight"])

@@ -10,6 +10,7 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 
 from benchmarks import grid as grid_module
+from benchmarks import report as report_module
 from benchmarks.evaluate import best_costs, dihedral8, gap_percent
 from benchmarks.report import main as report_main
 from common import AttentionModel, check_tours, evaluate, generate, make_env, tour_cost
@@ -119,17 +120,20 @@ def test_grid_skips_finished_runs_and_resumes_interrupted_ones(tmp_path):
 
 # -- the report -------------------------------------------------------------------------------
 
-def fake_run(root, algo, env, seed, epochs, test_cost, best_epoch, updates_per_epoch, val):
+def fake_run(root, algo, env, seed, epochs, test_cost, best_epoch, updates_per_epoch, val, seconds_per_epoch=3600.0,
+             **result):
     path = os.path.join(root, f"{env}__{algo}__s{seed}__e{epochs}", f"{env}__{algo}__{seed}__1")
     os.makedirs(path)
+    args = {"epochs": epochs, "rl4co": result.pop("rl4co", False)}
     with open(os.path.join(path, "result.json"), "w") as f:
         json.dump({"env": env, "algorithm": algo, "seed": seed, "best_epoch": best_epoch, "best_val_cost": min(val),
                    "test_cost": test_cost, "gradient_updates": updates_per_epoch * epochs, "instances": 1,
-                   "wall_time_s": 1.0, "args": {"epochs": epochs}}, f)
+                   "wall_time_s": 1.0, "args": args, **result}, f)
     writer = SummaryWriter(path)
     for epoch, cost in enumerate(val):
         writer.add_scalar("val/cost", cost, epoch)
         writer.add_scalar("val/cost_vs_updates", cost, updates_per_epoch * (epoch + 1))
+        writer.add_scalar("charts/wall_time_s", seconds_per_epoch * (epoch + 1), epoch)
     writer.close()
 
 
@@ -137,8 +141,8 @@ def test_report_tables_hold_the_numbers_put_in(tmp_path, monkeypatch):
     root = str(tmp_path / "grid")
     fake_run(root, "grpo", "tsp20", 42, 4, 4.0, 3, 80, [5.0, 4.6, 4.3, 4.1])
     fake_run(root, "grpo", "tsp20", 123, 4, 4.2, 2, 80, [5.2, 4.7, 4.4, 4.5])
-    fake_run(root, "pomo", "tsp20", 42, 4, 4.5, 3, 10, [6.0, 5.0, 4.8, 4.6])
-    fake_run(root, "pomo", "tsp20", 123, 4, 4.7, 3, 10, [6.2, 5.1, 4.9, 4.8])
+    fake_run(root, "pomo", "tsp20", 42, 4, 4.5, 3, 10, [6.0, 5.0, 4.8, 4.6], 1800.0, test_cost_single=4.9)
+    fake_run(root, "pomo", "tsp20", 123, 4, 4.7, 3, 10, [6.2, 5.1, 4.9, 4.8], 1800.0, test_cost_single=5.1)
     fake_run(root, "reinforce", "tsp20", 42, 4, 5.5, 0, 10, [5.6, 6.0, 7.0, 8.0])
     fake_run(root, "pomo", "tsp20", 42, 32, 4.05, 30, 10, [5.0] * 32)
     monkeypatch.setattr(sys, "argv", ["report", root])
@@ -146,12 +150,42 @@ def test_report_tables_hold_the_numbers_put_in(tmp_path, monkeypatch):
     report = open(os.path.join(root, "report.md")).read()
     assert "Table 1: test cost at 4 epochs" in report
     assert "| grpo | **4.100 ± 0.141** |" in report  # mean and sample std of 4.0 and 4.2, the column's best
-    assert "| pomo | 4.600 ± 0.141 |" in report and "| reinforce | 5.500 (1 seed) |" in report
+    assert "Configuration: the textbook defaults (all 6 runs without --rl4co)." in report
+    assert "| pomo (best of G starts)¹ | 4.600 ± 0.141 |" in report and "| reinforce | 5.500 (1 seed) |" in report
+    assert "| pomo (single start)¹ | 5.000 ± 0.141 |" in report and "¹ POMO's `test_cost` is the best of" in report
     assert "| *Concorde / LKH-3 (Kool et al. 2019)* | 3.84 |" in report
     assert "| ~8x | pomo | 32 | 4.050 (1 seed) |" in report
     # POMO made 40 updates in 4 epochs; GRPO's log is closest at 80 updates (epoch 0): 5.0 and 5.2.
     assert "| ~1x | grpo | matched | 5.100 ± 0.141 (val, epoch 0, 80 updates) |" in report
     assert "| tsp20 | grpo | 2-3/4 | 4.100 ± 0.141 |" in report and "| tsp20 | reinforce | 0/4 | 5.500 (1 seed) |" in report
+    # Table 4: POMO's 4 epochs took 2 h, the shortest; GRPO (1 h per epoch) had finished 0, 1 and 2 epochs by
+    # 0.5, 1 and 2 h: no value yet, then the best of epoch 0 (mean of 5.0 and 5.2), then of epochs 0-1.
+    assert "| tsp20 | pomo | 4 | 2.00 | 6.100 | 5.050 | 4.700 |" in report
+    assert "| tsp20 | grpo | 4 | 4.00 | – | 5.100 | 4.650 |" in report
+
+
+def test_matched_epoch_rule_takes_the_first_epoch_with_at_least_the_target_updates():
+    # The paper's tsp100 case: 100 POMO epochs x 391 batches = 39,100 updates; GRPO makes 3,128 per epoch, so
+    # epochs 11 (37,536) and 12 (40,664) are equally far. The rule picks 12, as the paper reads it.
+    updates = [(3128 * (e + 1), 20.0 - e) for e in range(20)]
+    assert report_module.matched_epoch(updates, list(range(20)), 100 * 391) == (8.0, 12, 40664)
+    assert report_module.matched_epoch(updates, list(range(20)), 3128) == (20.0, 0, 3128)  # exact hit
+    assert report_module.matched_epoch(updates[:3], [0, 1, 2], 10**6)[1] == 2  # never reached: the last
+
+
+def test_report_names_the_configuration_of_its_runs(tmp_path):
+    runs = [{"args": {"rl4co": True}}, {"args": {"rl4co": True}}]
+    assert "the paper's RL4CO setup (all 2 runs with --rl4co" in report_module.configuration(runs)
+    assert "MIXED, 2 of 3 runs with --rl4co" in report_module.configuration(runs + [{"args": {}}])
+
+
+def test_grid_rl4co_passes_the_flag_and_keeps_a_root_of_its_own(tmp_path):
+    run = grid_module.grid("cpu")[0]
+    assert "--rl4co" in grid_module.command(str(tmp_path), run, "cpu", rl4co=True)
+    assert "--rl4co" not in grid_module.command(str(tmp_path), run, "cpu")
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.grid", "--scale", "cpu", "--rl4co", "--dry-run",
+                           "--only", "env=tsp20", "algo=grpo", "seed=42"], cwd=ROOT, capture_output=True, text=True)
+    assert "--run-dir runs/grid_cpu_rl4co/" in proc.stdout and "--rl4co" in proc.stdout
 
 
 @pytest.mark.parametrize("env, package", [("tsp10", "elkai"), ("cvrp10", "hygese")])

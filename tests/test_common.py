@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from common import (AttentionModel, check_tours, cvrp_capacity, evaluate, generate, init_state, kool_dataset,
-                    make_env, resolve_device, save_atomic, step_state, tour_cost)
+from common import (AttentionModel, check_tours, cvrp_capacity, evaluate, generate, gumbel_max_sample, init_state,
+                    kool_dataset, make_env, mean_over_decisions, resolve_device, save_atomic, step_state, tour_cost)
 
 
 def small_policy(env, **kwargs):
@@ -178,10 +178,11 @@ def test_scored_log_likelihood_equals_sampled(name, num_traj, multistart, temper
     with torch.no_grad():
         out = policy.decode(inst, cache.detach(), "sample", num_traj, multistart, temperature)
     check_tours(env, inst, out.actions)
-    log_likelihood, entropy = policy.score(inst, cache, out.actions, multistart, temperature)
+    log_likelihood, entropy = policy.score(inst, cache, out.actions, multistart, temperature)[1:3]
     assert log_likelihood.shape == (8, num_traj) and log_likelihood.requires_grad
     assert torch.allclose(log_likelihood, out.log_likelihood, atol=1e-4)
     assert torch.allclose(entropy, out.entropy, atol=1e-4)
+    assert torch.equal(policy.score(inst, cache, out.actions, multistart, temperature).decisions, out.decisions)
     assert (out.log_likelihood < 0).all() and (entropy >= -1e-6).all()
     # forward(actions=...) is the same scorer behind the one-call API
     again = policy(inst, actions=out.actions, multistart=multistart, temperature=temperature)
@@ -255,7 +256,7 @@ def test_finished_cvrp_trajectories_idle_at_the_depot_with_log_prob_zero():
     with torch.no_grad():
         out = policy(inst, "sample", num_traj=4)
     actions = torch.nn.functional.pad(out.actions, (0, 3))  # three extra idle steps
-    log_likelihood, entropy = policy.score(inst, policy.encode(inst), actions)
+    log_likelihood, entropy = policy.score(inst, policy.encode(inst), actions)[1:3]
     assert torch.allclose(log_likelihood, out.log_likelihood, atol=1e-4)
     assert (entropy[..., -3:] == 0).all()
 
@@ -346,7 +347,7 @@ def test_mixed_precision_decoding_and_scoring(name):
         assert cache.nodes.dtype == torch.bfloat16 and cache.logit_key.dtype == torch.float32
         with torch.no_grad():
             out = policy.decode(inst, cache.detach(), "sample", 4)
-        log_likelihood, entropy = policy.score(inst, cache, out.actions)
+        log_likelihood, entropy = policy.score(inst, cache, out.actions)[1:3]
     check_tours(env, inst, out.actions)
     assert log_likelihood.dtype == torch.float32 and log_likelihood.requires_grad
     assert torch.allclose(log_likelihood, out.log_likelihood, atol=0.05 * env.num_loc)
@@ -355,3 +356,57 @@ def test_mixed_precision_decoding_and_scoring(name):
     fp32 = evaluate(policy, inst, 8)
     bf16 = evaluate(policy, inst, 8, amp_dtype=torch.bfloat16)
     assert bf16.dtype == torch.float32 and (bf16 - fp32).abs().max() < 0.5 * fp32.max()
+
+
+def test_gumbel_max_never_picks_an_infeasible_node_even_with_zero_noise():
+    logits = torch.tensor([[0.0, 1.0, float("-inf"), 2.0]])
+    feasible = torch.tensor([[True, True, False, True]])
+    zero_on_masked = torch.tensor([[1.0, 1.0, 0.0, 1.0]])  # E = 0 exactly on the infeasible node
+    assert (logits - zero_on_masked.log()).argmax(-1).item() == 2  # the unmasked formula picks it (NaN)
+    assert gumbel_max_sample(logits, feasible, zero_on_masked).item() == 3  # the mask applied after the noise
+    # and it samples softmax(logits)
+    torch.manual_seed(0)
+    draws = gumbel_max_sample(logits.expand(40_000, -1), feasible.expand(40_000, -1))
+    share = torch.bincount(draws, minlength=4).float() / draws.numel()
+    assert torch.allclose(share, logits.softmax(-1)[0], atol=0.01)
+
+
+def test_entropy_is_averaged_over_real_decisions_only():
+    assert mean_over_decisions(torch.tensor([[[1.0, 2.0, 0.0]]]), torch.tensor([[[True, True, False]]])) == 1.5
+    env, inst = batch("tsp5", 3)
+    policy = small_policy(env)
+    with torch.no_grad():
+        free = policy(inst, "sample", num_traj=2)  # steps with 5, 4, 3, 2 and 1 nodes left
+        forced = policy(inst, "sample", num_traj=5, multistart=True)  # the start is forced
+    assert (free.decisions.sum(-1) == 4).all() and not free.decisions[..., -1].any()
+    assert (forced.decisions.sum(-1) == 3).all() and not forced.decisions[..., 0].any()
+    # CVRP: a finished trajectory idling at the depot makes no decision
+    env, inst = batch("cvrp10", 8)
+    policy = small_policy(env)
+    with torch.no_grad():
+        out = policy(inst, "sample", num_traj=2)
+    idle = torch.nn.functional.pad(out.actions, (0, 3))  # three extra depot steps
+    scored = policy.score(inst, policy.encode(inst), idle)
+    assert not scored.decisions[..., -3:].any()
+    assert torch.equal(scored.decisions[..., :-3], out.decisions)
+    assert mean_over_decisions(scored.entropy, scored.decisions) > scored.entropy.mean()
+
+
+def test_kool_dataset_leaves_numpys_global_random_state_alone():
+    np.random.seed(7)
+    expected = np.random.uniform(size=3)
+    np.random.seed(7)
+    kool_dataset(make_env("tsp10"), "test", 5)
+    assert np.array_equal(np.random.uniform(size=3), expected)
+
+
+@pytest.mark.parametrize("name", ["tsp10", "cvrp10"])
+def test_evaluate_with_augmentation_is_the_best_of_the_8_transforms(name):
+    from common import dihedral8
+
+    env, inst = batch(name, 12)
+    policy = small_policy(env)
+    augmented = evaluate(policy, inst, batch_size=5, augment=True)  # batches of 5 -> 40 transformed instances
+    per_transform = evaluate(policy, dihedral8(inst), batch_size=40).view(8, 12)
+    assert torch.allclose(augmented, per_transform.min(0).values)
+    assert (augmented <= evaluate(policy, inst, batch_size=12) + 1e-6).all()  # the identity is one of the 8

@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+import common
 from common import AttentionModel, generate, make_env
 from helpers import RESULT_KEYS, SHARED_TB_KEYS, TINY, read_run, run_in_process, run_script
 from reinforce import (Args, RolloutBaseline, exponential_baseline, one_sided_paired_ttest, reinforce_loss,
@@ -54,7 +55,7 @@ def test_rollout_baseline_warmup_rollout_and_replacement():
     torch.manual_seed(0)
     policy = AttentionModel(env, embed_dim=32, n_layers=1, n_heads=4)
     gen = torch.Generator().manual_seed(0)
-    baseline = RolloutBaseline(policy, env, args, gen, torch.device("cpu"), None)
+    baseline = RolloutBaseline(policy, env, args, torch.device("cpu"), None)
     inst = generate(env, 8, "cpu", gen)
     cost = torch.arange(8.0)
     assert baseline(inst, cost, epoch=0).item() == pytest.approx(3.5)  # epoch 0: the batch mean alone
@@ -108,7 +109,7 @@ def test_rl4co_eval_mode_freezes_batch_norm_statistics_after_epoch_0(tmp_path):
                                  "--bl-eval-size", "64", "--epochs", str(epochs), *flags)
         return read_run(run_path)[3]["model"]
 
-    one, two = last_checkpoint(1, "--rl4co-eval-mode"), last_checkpoint(2, "--rl4co-eval-mode")
+    one, two = last_checkpoint(1, "--rl4co"), last_checkpoint(2, "--rl4co")  # --rl4co sets --rl4co-eval-mode
     default_two = last_checkpoint(2)
     stats = [k for k in one if k.endswith("running_mean") or k.endswith("running_var")]
     assert stats
@@ -117,3 +118,21 @@ def test_rl4co_eval_mode_freezes_batch_norm_statistics_after_epoch_0(tmp_path):
     assert not torch.equal(one["encoder.init_embed.weight"], two["encoder.init_embed.weight"])
     # By default epoch 1 trains in train mode and updates them.
     assert not any(torch.equal(one[k], default_two[k]) for k in stats)
+
+
+def test_the_baseline_evaluation_set_does_not_consume_the_training_generator(tmp_path, monkeypatch):
+    # Same seed, same training instances as the other four scripts: the rollout baseline draws its
+    # evaluation sets from a generator of its own.
+    original, first_batch = common.generate, []
+
+    def generate(env, batch_size, device, generator):
+        instance = original(env, batch_size, device, generator)
+        if batch_size == 64 and len(first_batch) < 1:  # TINY's training batch; the baseline's sets have 32
+            first_batch.append(instance["locs"].clone())
+        return instance
+
+    monkeypatch.setattr(common, "generate", generate)
+    run_in_process("reinforce.py", tmp_path / "r", "--env", "tsp10", *TINY, "--epochs", "1", "--bl-eval-size", "32")
+    reinforce_batch = first_batch.pop()
+    run_in_process("pomo.py", tmp_path / "p", "--env", "tsp10", *TINY, "--epochs", "1")
+    assert torch.equal(reinforce_batch, first_batch.pop())

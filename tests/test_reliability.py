@@ -90,6 +90,18 @@ def test_resume_can_extend_a_finished_run(tmp_path):
     assert [step for step, _ in scalars["val/cost"]] == [0, 1, 2]
 
 
+def test_a_resume_keeps_the_temperature_schedule_of_the_run(tmp_path):
+    # Annealing over 0.9 x 2 = 1.8 epochs, fixed at the start: extending the run to 3 epochs must
+    # not stretch it to 0.9 x 3 = 2.7 epochs (which would put epoch 2 back at T = 1.26).
+    _, run_path = run_in_process("grpo.py", tmp_path, *TINY, "--temp-anneal-fraction", "0.9")
+    run_in_process("grpo.py", tmp_path, "--resume", run_path, "--epochs", "3")
+    result, scalars, _, _ = read_run(run_path)
+    assert result["args"]["temp_anneal_epochs"] == pytest.approx(1.8)
+    per_batch = [v for _, v in scalars["charts/temperature"]]  # 4 batches per epoch
+    assert per_batch[0] == 2.0 and per_batch[4] == pytest.approx(2.0 - 1 / 1.8)
+    assert per_batch[8:] == [1.0] * 4
+
+
 KILL_WRITER = """
 import sys, torch
 from common import save_atomic
@@ -129,8 +141,8 @@ def poison_scores(monkeypatch, every):
 
     def score(self, *args, **kwargs):
         calls[0] += 1
-        log_likelihood, entropy = original(self, *args, **kwargs)
-        return (log_likelihood * math.nan if calls[0] % every == 0 else log_likelihood), entropy
+        scored = original(self, *args, **kwargs)
+        return scored._replace(log_likelihood=scored.log_likelihood * math.nan) if calls[0] % every == 0 else scored
 
     monkeypatch.setattr(common.AttentionModel, "score", score)
 
@@ -161,6 +173,64 @@ def test_fp16_overflow_is_not_a_failure(tmp_path):
     _, run_path = run_script("reinforce.py", tmp_path, "--env", "tsp10", *TINY, "--device", "cuda", "--dtype", "fp16")
     result, _, _, _ = read_run(run_path)
     assert result["skipped_updates"] == 0
+
+
+# -- the GPU's default precision (fp16 autocast + GradScaler), run on the CPU ----------------------
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_fp16_with_a_grad_scaler_on_the_cpu(tmp_path, monkeypatch, script):
+    monkeypatch.setenv("CPU_AUTOCAST_FOR_TESTS", "1")
+    original, seen = common.AttentionModel.logits, []
+
+    def logits(self, *args, **kwargs):
+        out = original(self, *args, **kwargs)
+        seen.append((torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu"), out.dtype))
+        return out
+
+    monkeypatch.setattr(common.AttentionModel, "logits", logits)
+    flags = ["--env", "cvrp10", *TINY, "--device", "cpu", "--dtype", "fp16", *extra(script)]
+    _, run_path = run_in_process(script, tmp_path, *flags)
+    result, scalars, best, last = read_run(run_path)
+    assert any(enabled and dtype == torch.float16 for enabled, dtype, _ in seen)  # autocast was on
+    assert all(out_dtype == torch.float32 for _, _, out_dtype in seen)  # the logits stayed fp32
+    assert last["scaler"]["scale"] > 0  # the GradScaler was active and saved
+    assert all(math.isfinite(v) for _, v in scalars["losses/policy_loss"])
+    # every planned update is either taken or an fp16 overflow skipped by the GradScaler
+    assert result["gradient_updates"] > 0 and result["skipped_updates"] == 0
+    assert result["gradient_updates"] + result["scaler_skips"] == result["args"]["total_gradient_updates"]
+    assert scalars["charts/scaler_skips"][-1][1] == result["scaler_skips"]
+    policy = common.AttentionModel(common.make_env("cvrp10"), 32, 2, 4)
+    policy.load_state_dict(best["model"])  # the checkpoint reloads into a plain fp32 policy
+    assert all(torch.isfinite(p).all() and p.dtype == torch.float32 for p in policy.parameters())
+
+
+class InfiniteGradient(torch.autograd.Function):
+    """Identity forward, infinite gradient backward: a finite loss whose gradients overflow."""
+
+    @staticmethod
+    def forward(ctx, x):
+        return x.clone()
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad * math.inf
+
+
+def test_a_collapsed_fp16_loss_scale_stops_the_run(tmp_path, monkeypatch):
+    monkeypatch.setenv("CPU_AUTOCAST_FOR_TESTS", "1")
+    original = common.AttentionModel.score
+
+    def score(self, *args, **kwargs):
+        scored = original(self, *args, **kwargs)
+        return scored._replace(log_likelihood=InfiniteGradient.apply(scored.log_likelihood))
+
+    monkeypatch.setattr(common.AttentionModel, "score", score)
+    with pytest.raises(SystemExit) as stop:
+        run_in_process("grpo.py", tmp_path, "--env", "tsp10", *TINY, "--device", "cpu", "--dtype", "fp16")
+    message = str(stop.value.code)
+    # The scale is read before the skip halves it: 65536 / 2**17 = 0.5 at the 18th overflow in a row.
+    assert "the fp16 loss scale fell below 1 after 18 overflow skips" in message
+    assert "Try --dtype bf16 or fp32" in message
 
 
 # -- determinism --------------------------------------------------------------------------------
@@ -210,6 +280,7 @@ CASES = [
     ("reinforce.py", ["--resume", "RESUME:reinforce.py", "--embed-dim", "64"],
      "--embed-dim 64 does not match the run in --resume"),
     ("grpo.py", ["--resume", "RESUME:grpo.py", "--n-layers", "6"], "--n-layers 6 does not match the run in --resume"),
+    ("grpo.py", ["--resume", "RESUME:grpo.py", "--train-size", "400"], "--train-size 400 does not match the run in --resume"),
     ("grpo.py", ["--resume", "no/such/run"], "--resume no/such/run: cannot read no/such/run/last.pt"),
 ]
 
