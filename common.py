@@ -111,6 +111,17 @@ def kool_dataset(env: Env, split: str, size: int = 10_000) -> dict:
     return _cvrp_instance(as_tensor(depot)[:, None], as_tensor(customers), as_tensor(demand), env.capacity)
 
 
+def merge_minibatches(parts: list, index: list, batch_size: int) -> torch.Tensor:
+    """Per-minibatch actions (b_j, M, T_j) put back at rows index[j] of one (B, M, max T) tensor.
+    Shorter ones are padded with node 0: the CVRP depot, where a finished route idles (log-prob 0,
+    no cost); TSP trajectories all have n steps."""
+    steps = max(part.shape[-1] for part in parts)
+    merged = parts[0].new_zeros(batch_size, parts[0].shape[1], steps)  # (B, M, T)
+    for part, rows in zip(parts, index):
+        merged[rows, :, : part.shape[-1]] = part
+    return merged
+
+
 def index_instances(instance: dict, index) -> dict:
     """Rows `index` (a slice or index tensor) of every tensor of an instance batch."""
     return {key: value[index] for key, value in instance.items()}

@@ -11,8 +11,8 @@ quarter of the instances (with both trajectories) and the same temperature sched
 over the first 30% of the epochs) as GRPO: 8 gradient updates per batch.
 
 Batch norm and the ratio: the minibatches (whole pairs) are composed once per batch and each is
-sampled in a forward pass of its own, so the sampler's log-likelihoods are the old ones under the
-batch-norm statistics its updates use: delta == delta_old (to float32 rounding) at each
+sampled in a forward pass of its own, then its old log-likelihoods are scored with the same
+composition, under the batch-norm statistics that sampled it: delta == delta_old exactly at each
 minibatch's first update. `--rl4co` samples the whole batch in one pass instead (README: RL4CO
 behaviour).
 
@@ -38,8 +38,9 @@ import torch
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-from common import (AttentionModel, Decoded, check_writable_dir, evaluate, generate, index_instances, kool_dataset, mean_over_decisions, make_env,
-                    resolve_device, rng_state, save_atomic, set_rng_state, tour_cost)
+from common import (AttentionModel, check_writable_dir, evaluate, generate, index_instances, kool_dataset, make_env,
+                    mean_over_decisions, merge_minibatches, resolve_device, rng_state, save_atomic, set_rng_state,
+                    tour_cost)
 
 
 @dataclass
@@ -105,13 +106,13 @@ class Args:
     temp_anneal_fraction: float = 0.3
     """fraction of the epochs over which the temperature falls linearly from temp_init to temp_final"""
     rl4co_full_batch_rollout: bool = False
-    """reproduce RL4CO: sample the whole batch in one pass, old log-likelihoods from it (batch-norm stats no update sees)"""
+    """reproduce RL4CO: one sampling pass over the whole batch, the old log-likelihoods from it (on with --rl4co)"""
     rl4co_clip_scaled_gradients: bool = False
-    """reproduce RL4CO's manual optimization under fp16: clip the loss-scaled gradients (no unscale first)"""
+    """reproduce RL4CO's manual optimization under fp16: clip the loss-scaled gradients (on with --rl4co)"""
 
     # to be filled in runtime
     temp_anneal_epochs: float = 0.0
-    """epochs of the temperature annealing: temp_anneal_fraction x --epochs when the run started, kept on resume"""
+    """epochs of the temperature annealing (computed: temp_anneal_fraction x the first --epochs, kept on resume)"""
     num_minibatches: int = 0
     """minibatches per inner epoch (computed: 1 / minibatch_fraction)"""
     num_batches_per_epoch: int = 0
@@ -202,6 +203,7 @@ if __name__ == "__main__":
         fail(f"--lr {args.lr} / --max-grad-norm {args.max_grad_norm} are invalid: expected lr >= 0 and max-grad-norm > 0")
     if args.rl4co:  # the paper's RL4CO runs (README: RL4CO behaviour)
         args.rl4co_full_batch_rollout = args.rl4co_clip_scaled_gradients = True
+        print("--rl4co: --rl4co-full-batch-rollout --rl4co-clip-scaled-gradients")
     # Algorithm specific checks
     if args.update_epochs < 1:
         fail(f"--update-epochs {args.update_epochs} is invalid: expected an integer >= 1")
@@ -219,7 +221,7 @@ if __name__ == "__main__":
              + (f", and a last batch (here {last_batch}) of at least k instances" if last_batch else ""))
     if not resumed or "temp_anneal_epochs" not in resumed["args"]:
         # Fixed when the run starts: resuming with more --epochs must not stretch the schedule.
-        args.temp_anneal_epochs = args.temp_anneal_fraction * args.epochs
+        args.temp_anneal_epochs = args.temp_anneal_fraction * (saved_args["epochs"] if resumed else args.epochs)
     args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
     args.updates_per_batch = args.update_epochs * args.num_minibatches
     args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
@@ -293,24 +295,27 @@ if __name__ == "__main__":
             batch_size = min(args.batch_size, args.train_size - batch_idx * args.batch_size)
             instance = generate(env, batch_size, device, generator)
 
-            # ROLLOUT: 2 samples per instance at temperature T, without gradients, one minibatch
-            # (whole pairs) at a time. In train mode batch norm normalizes with the statistics of the
-            # instances in one forward pass, so each minibatch is sampled in a pass of its own: the
-            # sampler's log-likelihood is then the old log-likelihood of the ratio, under the same
-            # statistics its updates score it with. (--rl4co: one pass over the whole batch, as in RL4CO.)
+            # ROLLOUT: a pair of samples per instance at temperature T, without gradients, one minibatch
+            # (whole pairs) at a time. In train mode batch norm normalizes with the statistics of the instances in one
+            # forward pass, so each minibatch is sampled in a pass of its own, and its old
+            # log-likelihoods are scored with that same composition by the scorer the updates use: the
+            # ratio compares each trajectory with the policy that drew it, and is exactly 1 at the
+            # first update in any precision. (--rl4co: the whole batch in one pass, as RL4CO does.)
             minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)  # (b,) each
             mb_instances = [index_instances(instance, mb) for mb in minibatches]  # gathered once for K epochs
             with torch.no_grad(), autocast():
                 if args.rl4co_full_batch_rollout:
-                    full = policy(instance, "sample", 2, temperature=temperature)  # (B, 2, T), (B, 2)
-                    samples = [Decoded(full.actions[mb], full.log_likelihood[mb]) for mb in minibatches]
+                    rollout = policy(instance, "sample", 2, temperature=temperature)
+                    actions, old_log_likelihood = rollout.actions, rollout.log_likelihood  # (B, 2, T), (B, 2)
                 else:
-                    samples = [policy(mb_instance, "sample", 2, temperature=temperature) for mb_instance in mb_instances]
-            # Batch tensors hold the minibatches one after the other: minibatch j is rows[j].
-            rows = torch.arange(batch_size, device=device).tensor_split(args.num_minibatches)
-            cost = torch.cat([tour_cost(env, mb_instance, sample.actions)
-                              for mb_instance, sample in zip(mb_instances, samples)])  # (B, 2)
-            old_log_likelihood = torch.cat([sample.log_likelihood for sample in samples])  # (B, 2)
+                    parts = [policy(mb_instance, "sample", 2, temperature=temperature,
+                                    need_log_likelihood=False).actions for mb_instance in mb_instances]  # (b, 2, T_j)
+                    actions = merge_minibatches(parts, minibatches, batch_size)  # (B, 2, T)
+                    old_log_likelihood = torch.empty(actions.shape[:2], device=device)  # (B, 2)
+                    for mb, mb_instance in zip(minibatches, mb_instances):
+                        old_log_likelihood[mb] = policy(mb_instance, actions=actions[mb],
+                                                        temperature=temperature).log_likelihood
+            cost = tour_cost(env, instance, actions)  # (B, 2)
 
             # ADVANTAGES over the full batch
             advantage = p3o_advantage(cost)  # (B,)
@@ -318,10 +323,13 @@ if __name__ == "__main__":
             # UPDATE: K inner epochs over the same minibatches, in a fresh order each time
             stats = defaultdict(list)
             for update_epoch in range(args.update_epochs):
+                if args.rl4co_full_batch_rollout and update_epoch > 0:  # RL4CO reshuffles its minibatches
+                    minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)
+                    mb_instances = [index_instances(instance, mb) for mb in minibatches]
                 for j in torch.randperm(args.num_minibatches).tolist():
-                    mb, mb_instance = rows[j], mb_instances[j]
+                    mb, mb_instance = minibatches[j], mb_instances[j]
                     with autocast():
-                        out = policy(mb_instance, actions=samples[j].actions, temperature=temperature)
+                        out = policy(mb_instance, actions=actions[mb], temperature=temperature)
                     loss, approx_kl, clipfrac = p3o_loss(out.log_likelihood, old_log_likelihood[mb], advantage[mb],
                                                          args.clip_coef)
                     optimizer.zero_grad(set_to_none=True)
@@ -329,6 +337,8 @@ if __name__ == "__main__":
                     if not args.rl4co_clip_scaled_gradients:
                         scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
                     grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), args.max_grad_norm)
+                    if args.rl4co_clip_scaled_gradients:
+                        scaler.unscale_(optimizer)  # RL4CO: unscaled after the clip (Lightning's optimizer_step)
                     # A non-finite loss or gradient skips the step instead of poisoning the weights (one host
                     # sync per update). Under fp16 a finite loss with non-finite gradients is an overflow: the
                     # GradScaler skips the step and halves its scale; counted apart, and fatal once the scale
@@ -338,8 +348,6 @@ if __name__ == "__main__":
                         gradient_updates += 1
                         skips_in_a_row = 0
                     elif scaler.is_enabled() and torch.isfinite(loss):
-                        if args.rl4co_clip_scaled_gradients:
-                            scaler.unscale_(optimizer)  # records the overflow, as scaler.step would, for scaler.update()
                         scaler_skips += 1
                         if scaler.get_scale() < MIN_LOSS_SCALE:
                             sys.exit(f"error: the fp16 loss scale fell below {MIN_LOSS_SCALE:g} after {scaler_skips} overflow skips "

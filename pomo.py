@@ -163,6 +163,7 @@ if __name__ == "__main__":
         fail(f"--lr {args.lr} / --max-grad-norm {args.max_grad_norm} are invalid: expected lr >= 0 and max-grad-norm > 0")
     if args.rl4co:  # RL4CO's POMO (README: RL4CO behaviour); G stays the paper's 4, RL4CO's default is all N
         args.normalization, args.graph_context, args.augment = "instance", False, True
+        print("--rl4co: --normalization instance --no-graph-context --augment")
     # Algorithm specific checks
     if not 2 <= args.num_starts <= env.num_loc:
         fail(f"--num-starts {args.num_starts} is invalid for {env.name}: expected 2..{env.num_loc} "

@@ -11,12 +11,13 @@ detached. Loss = clipped surrogate (eps 0.2) + 0.5 * Huber(V(x), C(tau)) - ent_c
 quarter of the batch: 8 gradient updates per batch. Fresh instances every epoch.
 
 Batch norm and the ratio: the minibatches are composed once per batch and each is sampled in a
-forward pass of its own (its old values likewise), so the sampler's log-likelihood is the old one
-under the batch-norm statistics its updates use: the ratio is 1 (to float32 rounding) at each
+forward pass of its own, then its old log-likelihoods (and old values) are scored with the same
+composition, under the batch-norm statistics that sampled it: the ratio is exactly 1 at each
 minibatch's first update.
 
 `--rl4co` runs RL4CO's PPO instead (README: RL4CO behaviour): the whole batch sampled in one pass,
-the advantage recomputed in every minibatch with the current critic, the critic's encoder a copy of
+the minibatches reshuffled in every inner epoch, the advantage recomputed in every minibatch with
+the current critic, the critic's encoder a copy of
 the actor's, max_grad_norm 0.5, one training set reused every epoch, and under fp16 the clip on the
 loss-scaled gradients.
 
@@ -44,8 +45,9 @@ import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-from common import (AttentionModel, Decoded, Encoder, check_writable_dir, evaluate, generate, index_instances, kool_dataset, mean_over_decisions,
-                    make_env, resolve_device, rng_state, save_atomic, set_rng_state, tour_cost)
+from common import (AttentionModel, Encoder, check_writable_dir, evaluate, generate, index_instances, kool_dataset,
+                    make_env, mean_over_decisions, merge_minibatches, resolve_device, rng_state, save_atomic,
+                    set_rng_state, tour_cost)
 
 
 @dataclass
@@ -113,13 +115,13 @@ class Args:
     reuse_train_set: bool = False
     """reproduce RL4CO: draw one set of train_size instances and train on it every epoch (on with --rl4co)"""
     rl4co_full_batch_rollout: bool = False
-    """reproduce RL4CO: sample the whole batch in one pass, old log-likelihoods from it (batch-norm stats no update sees)"""
+    """reproduce RL4CO: one sampling pass over the whole batch, the old log-likelihoods from it (on with --rl4co)"""
     rl4co_minibatch_advantage: bool = False
     """reproduce RL4CO: recompute A = V(x) - C(tau) in every minibatch with the current critic"""
     rl4co_critic_from_actor: bool = False
     """reproduce RL4CO: the critic's encoder starts as a copy of the actor's encoder"""
     rl4co_clip_scaled_gradients: bool = False
-    """reproduce RL4CO's manual optimization under fp16: clip the loss-scaled gradients (no unscale first)"""
+    """reproduce RL4CO's manual optimization under fp16: clip the loss-scaled gradients (on with --rl4co)"""
 
     # to be filled in runtime
     num_minibatches: int = 0
@@ -223,6 +225,8 @@ if __name__ == "__main__":
         args.reuse_train_set = args.rl4co_full_batch_rollout = args.rl4co_minibatch_advantage = True
         args.rl4co_critic_from_actor = args.rl4co_clip_scaled_gradients = True
         args.max_grad_norm = 0.5
+        print("--rl4co: --reuse-train-set --rl4co-full-batch-rollout --rl4co-minibatch-advantage "
+              "--rl4co-critic-from-actor --rl4co-clip-scaled-gradients --max-grad-norm 0.5")
     # Algorithm specific checks
     if args.update_epochs < 1:
         fail(f"--update-epochs {args.update_epochs} is invalid: expected an integer >= 1")
@@ -326,26 +330,30 @@ if __name__ == "__main__":
             else:
                 instance = generate(env, batch_size, device, generator)
 
-            # ROLLOUT: one sample per instance at T = 1, without gradients, one minibatch at a time.
-            # In train mode batch norm normalizes with the statistics of the instances in one forward
-            # pass, so each minibatch is sampled in a pass of its own: the sampler's log-likelihood
-            # is then the old log-likelihood of the ratio, under the same statistics its updates
-            # score it with. (--rl4co: one pass over the whole batch, as in RL4CO.)
+            # ROLLOUT: one sample per instance at T = 1, without gradients, one minibatch at a time. In
+            # train mode batch norm normalizes with the statistics of the instances in one
+            # forward pass, so each minibatch is sampled in a pass of its own, and its old
+            # log-likelihoods are scored with that same composition by the scorer the updates use: the
+            # ratio compares each trajectory with the policy that drew it, and is exactly 1 at the
+            # first update in any precision. (--rl4co: the whole batch in one pass, as RL4CO does.)
             minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)  # (b,) each
             mb_instances = [index_instances(instance, mb) for mb in minibatches]  # gathered once for K epochs
             with torch.no_grad(), autocast():
                 if args.rl4co_full_batch_rollout:
-                    full = policy(instance, "sample")  # (B, 1, T), (B, 1)
-                    samples = [Decoded(full.actions[mb], full.log_likelihood[mb]) for mb in minibatches]
+                    rollout = policy(instance, "sample")
+                    actions, old_log_likelihood = rollout.actions, rollout.log_likelihood  # (B, 1, T), (B, 1)
                 else:
-                    samples = [policy(mb_instance, "sample") for mb_instance in mb_instances]
-                # Old values likewise minibatch by minibatch: the critic has batch norm too.
-                old_value = torch.cat([critic(mb_instance) for mb_instance in mb_instances])  # (B,)
-            # Batch tensors hold the minibatches one after the other: minibatch j is rows[j].
-            rows = torch.arange(batch_size, device=device).tensor_split(args.num_minibatches)
-            cost = torch.cat([tour_cost(env, mb_instance, sample.actions)[:, 0]
-                              for mb_instance, sample in zip(mb_instances, samples)])  # (B,)
-            old_log_likelihood = torch.cat([sample.log_likelihood[:, 0] for sample in samples])  # (B,)
+                    parts = [policy(mb_instance, "sample", need_log_likelihood=False).actions
+                             for mb_instance in mb_instances]  # (b, 1, T_j)
+                    actions = merge_minibatches(parts, minibatches, batch_size)  # (B, 1, T)
+                    old_log_likelihood = torch.empty(actions.shape[:2], device=device)  # (B, 1)
+                    for mb, mb_instance in zip(minibatches, mb_instances):
+                        old_log_likelihood[mb] = policy(mb_instance, actions=actions[mb]).log_likelihood
+                old_value = torch.empty(batch_size, device=device)  # (B,), per minibatch: the critic has batch norm too
+                for mb, mb_instance in zip(minibatches, mb_instances):
+                    old_value[mb] = critic(mb_instance)
+            old_log_likelihood = old_log_likelihood[:, 0]  # (B,)
+            cost = tour_cost(env, instance, actions)[:, 0]  # (B,)
 
             # ADVANTAGES over the full batch, with the critic as it was before the updates
             advantage = ppo_advantage(cost, old_value)  # (B,)
@@ -353,10 +361,13 @@ if __name__ == "__main__":
             # UPDATE: K inner epochs over the same minibatches, in a fresh order each time
             stats = defaultdict(list)
             for update_epoch in range(args.update_epochs):
+                if args.rl4co_full_batch_rollout and update_epoch > 0:  # RL4CO reshuffles its minibatches
+                    minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)
+                    mb_instances = [index_instances(instance, mb) for mb in minibatches]
                 for j in torch.randperm(args.num_minibatches).tolist():
-                    mb, mb_instance = rows[j], mb_instances[j]
+                    mb, mb_instance = minibatches[j], mb_instances[j]
                     with autocast():
-                        out = policy(mb_instance, actions=samples[j].actions)
+                        out = policy(mb_instance, actions=actions[mb])
                         value = critic(mb_instance)  # (b,)
                     # RL4CO: the advantage from the current critic, after the updates so far.
                     mb_advantage = ppo_advantage(cost[mb], value) if args.rl4co_minibatch_advantage else advantage[mb]
@@ -368,6 +379,8 @@ if __name__ == "__main__":
                     if not args.rl4co_clip_scaled_gradients:
                         scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
                     grad_norm = torch.nn.utils.clip_grad_norm_(parameters, args.max_grad_norm)
+                    if args.rl4co_clip_scaled_gradients:
+                        scaler.unscale_(optimizer)  # RL4CO: unscaled after the clip (Lightning's optimizer_step)
                     # A non-finite loss or gradient skips the step instead of poisoning the weights (one host
                     # sync per update). Under fp16 a finite loss with non-finite gradients is an overflow: the
                     # GradScaler skips the step and halves its scale; counted apart, and fatal once the scale
@@ -377,8 +390,6 @@ if __name__ == "__main__":
                         gradient_updates += 1
                         skips_in_a_row = 0
                     elif scaler.is_enabled() and torch.isfinite(loss):
-                        if args.rl4co_clip_scaled_gradients:
-                            scaler.unscale_(optimizer)  # records the overflow, as scaler.step would, for scaler.update()
                         scaler_skips += 1
                         if scaler.get_scale() < MIN_LOSS_SCALE:
                             sys.exit(f"error: the fp16 loss scale fell below {MIN_LOSS_SCALE:g} after {scaler_skips} overflow skips "

@@ -151,7 +151,7 @@ class RolloutBaseline:
         self.env, self.args, self.device, self.amp_dtype = env, args, device, amp_dtype
         # Its own generator: the evaluation sets do not consume the training generator, so for the
         # same seed REINFORCE trains on the same instances as the other four scripts.
-        self.generator = torch.Generator(device).manual_seed(args.seed + 1)
+        self.generator = torch.Generator(device).manual_seed(args.seed + 2**40)  # no training seed's stream
         self.ema = None
         if state is None:
             self.update(policy)
@@ -159,7 +159,8 @@ class RolloutBaseline:
             self.policy = copy.deepcopy(policy).eval().requires_grad_(False)
             self.policy.load_state_dict(state["policy"])
             self.eval_set, self.eval_costs, self.ema = state["eval_set"], state["eval_costs"], state["ema"]
-            self.generator.set_state(state["generator"])
+            if "generator" in state:  # absent in checkpoints written before it had one
+                self.generator.set_state(state["generator"])
 
     def update(self, policy):
         self.policy = copy.deepcopy(policy).eval().requires_grad_(False)
@@ -243,6 +244,7 @@ if __name__ == "__main__":
         fail(f"--lr {args.lr} / --max-grad-norm {args.max_grad_norm} are invalid: expected lr >= 0 and max-grad-norm > 0")
     if args.rl4co:  # the paper's RL4CO runs (README: RL4CO behaviour)
         args.rl4co_eval_mode = True
+        print("--rl4co: --rl4co-eval-mode")
     # Algorithm specific checks
     if args.bl_eval_size < 1:
         fail(f"--bl-eval-size {args.bl_eval_size} is invalid: expected an integer >= 1")
@@ -391,10 +393,10 @@ if __name__ == "__main__":
         val_cost = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
         writer.add_scalar("val/cost", val_cost, epoch)
         writer.add_scalar("val/cost_vs_updates", val_cost, gradient_updates)
-        writer.add_scalar("charts/wall_time_s", loop_start_wall + time.time() - start_time, epoch)  # x-axis of cost vs time
         bl_info = baseline.epoch_callback(policy)
         for key, value in bl_info.items():
             writer.add_scalar(f"baseline/{key}", value, epoch)
+        writer.add_scalar("charts/wall_time_s", loop_start_wall + time.time() - start_time, epoch)  # x-axis of cost vs time
         if val_cost < best_val_cost:
             best_val_cost, best_epoch = val_cost, epoch
             save_atomic({"model": policy.state_dict(), "args": asdict(args), "script": script, "epoch": epoch,

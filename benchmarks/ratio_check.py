@@ -4,11 +4,12 @@
     python -m benchmarks.ratio_check --script ppo.py --env tsp50 --flags=--rl4co
 
 Runs one batch of the script (lr 0, so the parameters never move) with `AttentionModel.decode`
-and `.score` wrapped: each sampled trajectory is scored under the sampling pass's own cache (its
-batch-norm statistics), and again in every update pass. Prints the mean and max of
-|log pi_sampler(tau) - log pi_update(tau)|: 0 up to float32 rounding when old log-likelihoods come
-from the policy that sampled; under train-mode batch norm with full-batch sampling (--rl4co) it is
-the gap between the sampling policy and the one the ratio is taken against.
+and `.score` wrapped: each sampled trajectory's log-likelihood as the sampler computed it (step by
+step, under the sampling pass's batch-norm statistics) is compared with the one every update pass
+scores it with, which at lr 0 is the old log-likelihood of its ratio. Prints the mean and max of
+|log pi_sampler(tau) - log pi_update(tau)|: float32 rounding when old log-likelihoods come from the
+policy that sampled; under train-mode batch norm with full-batch sampling (--rl4co) it is the gap
+between the sampling policy and the one the ratio is taken against.
 """
 
 import argparse
@@ -30,7 +31,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def sampled_and_updated_log_likelihoods(script: str, run_dir: str, *flags: str) -> dict:
     """Run `script` in this process with `flags`; return {trajectory: (sampled, [updated, ...])},
     a trajectory being (instance coordinates as bytes, its actions)."""
-    sampled, updated, inside = {}, {}, []
+    sampled, updated = {}, {}
     decode, score = common.AttentionModel.decode, common.AttentionModel.score
 
     def key(instance, actions, b, m):
@@ -38,20 +39,19 @@ def sampled_and_updated_log_likelihoods(script: str, run_dir: str, *flags: str) 
 
     def recording_decode(self, instance, cache, decode_type="sample", num_traj=1, multistart=False,
                          temperature=1.0, need_log_likelihood=True):
-        out = decode(self, instance, cache, decode_type, num_traj, multistart, temperature, need_log_likelihood)
+        # The sampler's own step-by-step log-likelihood, even where the script did not ask for it:
+        # computing it draws no random numbers, so the actions are the ones the script gets.
+        out = decode(self, instance, cache, decode_type, num_traj, multistart, temperature, True)
         if decode_type == "sample" and self.training:
-            inside.append(True)  # scored under the sampling pass's own cache: its batch-norm statistics
-            log_likelihood = score(self, instance, cache, out.actions, multistart, temperature).log_likelihood
-            inside.pop()
             for b in range(out.actions.shape[0]):
                 for m in range(out.actions.shape[1]):
-                    sampled[key(instance, out.actions, b, m)] = log_likelihood[b, m].item()
+                    sampled[key(instance, out.actions, b, m)] = out.log_likelihood[b, m].item()
         return out
 
     def recording_score(self, instance, cache, actions, multistart=False, temperature=1.0):
         scored = score(self, instance, cache, actions, multistart, temperature)
         log_likelihood = scored.log_likelihood
-        if torch.is_grad_enabled() and not inside:  # an update pass
+        if torch.is_grad_enabled():  # an update pass
             for b in range(actions.shape[0]):
                 for m in range(actions.shape[1]):
                     updated.setdefault(key(instance, actions, b, m), []).append(log_likelihood[b, m].item())

@@ -12,8 +12,9 @@ Reads every `result.json` below the folder and, for the curves, the runs' Tensor
   (`test_cost_single`), which is what every other row is.
 - Table 2: gradient-update-matched: POMO and REINFORCE at 8x the base epochs against GRPO at the base
   epochs; and at the base epochs, GRPO's validation cost at the first epoch by whose end GRPO has
-  made at least as many gradient updates as POMO made in all its base epochs (from its log; on a
-  tie in distance this is the later epoch, as the paper reads it).
+  made at least as many gradient updates as POMO made in all its base epochs (from its log): a
+  ceiling rule, never the closest epoch below. At the paper's tsp100 numbers, where epochs 11 and
+  12 are equally far from POMO's count, it gives epoch 12, as the paper reads it.
 - Table 3: the epoch of the best checkpoint per method (range over seeds).
 - Table 4: validation cost against wall-clock training time (`charts/wall_time_s`, per epoch): the
   best validation cost reached within 1/4, 1/2 and all of the shortest method's training time.
@@ -52,8 +53,9 @@ LITERATURE = {"tsp20": (3.84, 3.85), "tsp50": (5.70, 5.80), "tsp100": (7.76, 8.1
               "cvrp20": (6.14, 6.40), "cvrp50": (10.38, 10.98), "cvrp100": (15.65, 16.80)}
 
 POMO_FOOTNOTE = (
-    "¹ POMO's `test_cost` is the best of its G greedy trajectories from forced starts; every other row, and "
-    "POMO's single-start row, is one greedy trajectory. The paper's POMO row (one \"greedy\" column for all five "
+    "¹ POMO's `test_cost` is the best of its G greedy trajectories from forced starts (with `--augment`, "
+    "of 8 transforms x G); every other row, and POMO's single-start row, is one greedy trajectory, and bold "
+    "marks the best of those. The paper's POMO row (one \"greedy\" column for all five "
     "methods) is most likely RL4CO's logged `test/reward`, which for POMO is the *mean* over its G multi-start "
     "greedy trajectories (and over 8 augmentations at RL4CO's default `num_augment=8`), not their best: its "
     "TSP-50 value, 5.90, is worse than a single-trajectory AM's 5.80 (Kool et al.), which a best-of-4 hardly is. "
@@ -117,16 +119,22 @@ def table1(runs, base_epochs, envs):
             if "test_cost_single" in run:
                 single[run["algorithm"], run["env"]].append(run["test_cost_single"])
     algos = [a for a in ORDER if any((a, e) in cells for e in envs)]
-    best = {e: min((statistics.mean(cells[a, e]), a) for a in algos if (a, e) in cells)[1]
-            for e in envs if any((a, e) in cells for a in algos)}
+    # Bold marks the best single greedy trajectory: POMO's best-of-G row takes no part.
+    comparable = {(a, e): single[a, e] if a == "pomo" else costs for (a, e), costs in cells.items()
+                  if a != "pomo" or (a, e) in single}
+    best = {e: min((statistics.mean(comparable[a, e]), a) for a in algos if (a, e) in comparable)[1]
+            for e in envs if any((a, e) in comparable for a in algos)}
+    augmented = any(r["args"].get("augment") for r in runs if r["algorithm"] == "pomo")
+    pomo_label = "pomo (best of 8 transforms x G starts)¹" if augmented else "pomo (best of G starts)¹"
     lines = [f"### Table 1: test cost at {base_epochs} epochs (mean ± sample std over seeds, greedy; best per column bold)",
              "", "| method | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
     for algo in algos:
-        row = [fmt(cells[algo, e], best.get(e) == algo) if (algo, e) in cells else "–" for e in envs]
-        lines.append(f"| {algo}{' (best of G starts)¹' if algo == 'pomo' else ''} | " + " | ".join(row) + " |")
+        row = [fmt(cells[algo, e], best.get(e) == algo and algo != "pomo") if (algo, e) in cells else "–"
+               for e in envs]
+        lines.append(f"| {pomo_label if algo == 'pomo' else algo} | " + " | ".join(row) + " |")
         if algo == "pomo" and any(("pomo", e) in single for e in envs):
             lines.append("| pomo (single start)¹ | " + " | ".join(
-                fmt(single["pomo", e]) if ("pomo", e) in single else "–" for e in envs) + " |")
+                fmt(single["pomo", e], best.get(e) == "pomo") if ("pomo", e) in single else "–" for e in envs) + " |")
     lit = [e for e in envs if e in LITERATURE]
     if lit:
         lines.append("| *Concorde / LKH-3 (Kool et al. 2019)* | " + " | ".join(
@@ -177,6 +185,7 @@ def table2(runs, base_epochs, cells):
         lines.append(f"| ~{8}x | {algo} | {epochs} | " + " | ".join(show(source.get((algo, e))) for e in matched_envs) + " |")
     for algo in ("pomo", "reinforce"):
         lines.append(f"| ~1x | {algo} | {base_epochs} | " + " | ".join(show(cells.get((algo, e))) for e in matched_envs) + " |")
+    lines_note = "POMO's rows are the best of its G starts (Table 1's footnote); the others one greedy trajectory."
     row = []
     for e in matched_envs:
         pomo_updates = [r["gradient_updates"] for r in runs if r["algorithm"] == "pomo" and r["env"] == e
@@ -193,6 +202,7 @@ def table2(runs, base_epochs, cells):
         row.append(f"{fmt([p[0] for p in picks])} (val, epoch {'/'.join(str(x) for x in epochs)}, "
                    f"{int(statistics.mean(p[2] for p in picks))} updates)")
     lines.append("| ~1x | grpo | matched | " + " | ".join(row) + " |")
+    lines += ["", lines_note]
     paper = [e for e in matched_envs if e in PAPER_TABLE2]
     if paper and base_epochs == 100:
         lines += ["", "The paper's Table 2: " + "; ".join(

@@ -153,14 +153,13 @@ def test_minibatch_composition_changes_batch_norm_log_likelihoods():
 
 @pytest.mark.parametrize("script", ["grpo.py", "p3o.py", "ppo.py"])
 @pytest.mark.parametrize("normalization", ["batch", "instance"])
-def test_ratio_is_one_without_parameter_change(tmp_path, script, normalization):
+def test_ratio_is_exactly_one_without_parameter_change(tmp_path, script, normalization):
     # With lr 0 the parameters never move, so every update sees ratio 1 if and only if the old
-    # log-likelihoods come from the statistics the update scores the new ones with. (Old ones come
-    # from the step-by-step sampler, new ones from the parallel scorer: equal to float32 rounding.)
+    # log-likelihoods were scored exactly as the update scores the new ones.
     _, run_path = run_in_process(script, tmp_path, "--env", "tsp10", *TINY, "--epochs", "1", "--lr", "0",
                                  "--normalization", normalization)
     _, scalars, _, _ = read_run(run_path)
-    assert all(abs(v) < 1e-7 for _, v in scalars["losses/approx_kl"])
+    assert all(v == 0.0 for _, v in scalars["losses/approx_kl"])
     assert all(v == 0.0 for _, v in scalars["losses/clipfrac"])
 
 

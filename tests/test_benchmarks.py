@@ -237,3 +237,18 @@ def test_rl4co_with_our_weights_decodes_our_greedy_tours(name):
     with torch.inference_mode():
         their_cost = -theirs(td.clone(), rl4co_env, phase="test", decode_type="greedy")["reward"]
     assert torch.allclose(evaluate(policy, data, 32), their_cost, atol=1e-4)
+
+
+def test_compare_runs_tabulates_each_epochs_validation_and_training_cost(tmp_path):
+    from benchmarks.compare_runs import epoch_curves
+
+    _, run_path = run_in_process("pomo.py", tmp_path, "--env", "tsp10", *TINY)
+    with open(os.path.join(run_path, "result.json")) as f:
+        result = json.load(f)
+    rows = epoch_curves(run_path)
+    assert [r[0] for r in rows] == [0, 1] and [r[3] for r in rows] == [4, 8]  # epochs, updates by their end
+    assert min(r[1] for r in rows) == pytest.approx(result["best_val_cost"])
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.compare_runs", run_path, run_path, "--labels", "a", "b",
+                           "--out", str(tmp_path / "out")], cwd=ROOT, capture_output=True, text=True)
+    table = open(tmp_path / "out" / "curves.md").read()
+    assert proc.returncode == 0 and f"| 1 | {rows[1][1]:.3f} ({rows[1][2]:.2f}) | {rows[1][1]:.3f}" in table

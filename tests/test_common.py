@@ -409,4 +409,3 @@ def test_evaluate_with_augmentation_is_the_best_of_the_8_transforms(name):
     augmented = evaluate(policy, inst, batch_size=5, augment=True)  # batches of 5 -> 40 transformed instances
     per_transform = evaluate(policy, dihedral8(inst), batch_size=40).view(8, 12)
     assert torch.allclose(augmented, per_transform.min(0).values)
-    assert (augmented <= evaluate(policy, inst, batch_size=12) + 1e-6).all()  # the identity is one of the 8

@@ -204,6 +204,19 @@ def test_fp16_with_a_grad_scaler_on_the_cpu(tmp_path, monkeypatch, script):
     assert all(torch.isfinite(p).all() and p.dtype == torch.float32 for p in policy.parameters())
 
 
+@pytest.mark.parametrize("script", ["grpo.py", "ppo.py"])
+def test_non_finite_losses_under_fp16_with_rl4cos_scaled_clipping(tmp_path, monkeypatch, script):
+    # --rl4co clips the loss-scaled gradients, then unscales: a NaN loss must still be a counted skip.
+    monkeypatch.setenv("CPU_AUTOCAST_FOR_TESTS", "1")
+    poison_scores(monkeypatch, every=3)
+    _, run_path = run_in_process(script, tmp_path, "--env", "tsp10", *TINY, "--device", "cpu", "--dtype", "fp16",
+                                 "--rl4co")
+    result, _, _, _ = read_run(run_path)
+    assert result["skipped_updates"] > 0 and result["args"]["rl4co_clip_scaled_gradients"]
+    assert result["gradient_updates"] + result["skipped_updates"] + result["scaler_skips"] == \
+        result["args"]["total_gradient_updates"]
+
+
 class InfiniteGradient(torch.autograd.Function):
     """Identity forward, infinite gradient backward: a finite loss whose gradients overflow."""
 
