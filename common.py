@@ -22,6 +22,7 @@ import math
 import os
 import random
 import re
+import sys
 from dataclasses import dataclass
 from typing import NamedTuple, Optional
 
@@ -631,6 +632,19 @@ def resolve_device(device: str, dtype: str):
     if device.type == "cpu" and dtype != "fp32" and os.environ.get("CPU_AUTOCAST_FOR_TESTS") != "1":
         raise ValueError(f"--dtype {dtype} needs CUDA; on the CPU use --dtype fp32")
     return device, amp[dtype]
+
+
+# fp16: the GradScaler halves its scale (from 2**16) at each overflow; below 1 it has given up.
+MIN_LOSS_SCALE = 1.0
+
+
+def check_loss_scale(scaler, scaler_skips: int, where: str) -> None:
+    """After an fp16 overflow skip: stop the run (exit 1, one message) once the loss scale has fallen
+    below MIN_LOSS_SCALE, where the gradients are not finite at any scale."""
+    if scaler.get_scale() < MIN_LOSS_SCALE:
+        sys.exit(f"error: the fp16 loss scale fell below {MIN_LOSS_SCALE:g} after {scaler_skips} overflow skips "
+                 f"({where}): the gradients are not finite at any scale; stopping. last.pt and best.pt hold the "
+                 "last good epoch. Try --dtype bf16 or fp32, or a lower --lr.")
 
 
 def save_atomic(obj, path: str) -> None:

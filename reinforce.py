@@ -33,8 +33,8 @@ import torch
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-from common import (AttentionModel, check_writable_dir, evaluate, generate, kool_dataset, make_env, mean_over_decisions,
-                    resolve_device, rng_state, save_atomic, set_rng_state, tour_cost)
+from common import (AttentionModel, check_loss_scale, check_writable_dir, evaluate, generate, kool_dataset, make_env,
+                    mean_over_decisions, resolve_device, rng_state, save_atomic, set_rng_state, tour_cost)
 
 
 @dataclass
@@ -196,10 +196,6 @@ class RolloutBaseline:
                 "ema": self.ema, "generator": self.generator.get_state()}
 
 
-# fp16: the GradScaler halves its scale (from 2**16) at each overflow; below 1 it has given up.
-MIN_LOSS_SCALE = 1.0
-
-
 def fail(message: str):
     """Bad input: one line on stderr, exit status 2, before any work."""
     print(f"error: {message}", file=sys.stderr)
@@ -351,10 +347,7 @@ if __name__ == "__main__":
                 skips_in_a_row = 0
             elif scaler.is_enabled() and torch.isfinite(loss):
                 scaler_skips += 1
-                if scaler.get_scale() < MIN_LOSS_SCALE:
-                    sys.exit(f"error: the fp16 loss scale fell below {MIN_LOSS_SCALE:g} after {scaler_skips} overflow skips "
-                             f"(epoch {epoch}, batch {batch_idx}): the gradients are not finite at any scale; stopping. "
-                             f"last.pt and best.pt hold the last good epoch. Try --dtype bf16 or fp32, or a lower --lr.")
+                check_loss_scale(scaler, scaler_skips, f"epoch {epoch}, batch {batch_idx}")
             else:
                 skipped_updates, skips_in_a_row = skipped_updates + 1, skips_in_a_row + 1
                 if skips_in_a_row >= args.max_consecutive_skips:

@@ -60,8 +60,9 @@ def main():
         return
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, rows in curves.items():
-        ax.plot([r[0] for r in rows], [r[1] for r in rows], marker="o", label=f"{label}: validation (greedy)")
-        ax.plot([r[0] for r in rows], [r[2] for r in rows], linestyle="--", alpha=0.6, label=f"{label}: training (sampled)")
+        (line,) = ax.plot([r[0] for r in rows], [r[1] for r in rows], marker="o", label=f"{label}: validation (greedy)")
+        ax.plot([r[0] for r in rows], [r[2] for r in rows], linestyle="--", alpha=0.6, color=line.get_color(),
+                label=f"{label}: training (sampled)")
     ax.set_xlabel("epoch")
     ax.set_ylabel("cost")
     ax.legend(fontsize=8)
