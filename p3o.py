@@ -292,11 +292,11 @@ if __name__ == "__main__":
             instance = generate(env, batch_size, device, generator)
 
             # ROLLOUT: a pair of samples per instance at temperature T, without gradients, one minibatch
-            # (whole pairs) at a time. In train mode batch norm normalizes with the statistics of the instances in one
-            # forward pass, so each minibatch is sampled in a pass of its own, and its old
-            # log-likelihoods are scored with that same composition by the scorer the updates use: the
-            # ratio compares each trajectory with the policy that drew it, and is exactly 1 at the
-            # first update in any precision. (--rl4co: the whole batch in one pass, as RL4CO does.)
+            # (whole pairs) at a time. In train mode batch norm normalizes with the statistics of the
+            # instances in one forward pass, so each minibatch is sampled in a pass of its own, and its old
+            # log-likelihoods are scored with that same composition by the scorer the updates use: the ratio
+            # compares each trajectory with the policy that drew it, and is exactly 1 at the first update in
+            # any precision. (--rl4co: the whole batch in one pass, as RL4CO does.)
             minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)  # (b,) each
             mb_instances = [index_instances(instance, mb) for mb in minibatches]  # gathered once for K epochs
             with torch.no_grad(), autocast():

@@ -17,9 +17,8 @@ minibatch's first update.
 
 `--rl4co` runs RL4CO's PPO instead (README: RL4CO behaviour): the whole batch sampled in one pass,
 the minibatches reshuffled in every inner epoch, the advantage recomputed in every minibatch with
-the current critic, the critic's encoder a copy of
-the actor's, max_grad_norm 0.5, one training set reused every epoch, and under fp16 the clip on the
-loss-scaled gradients.
+the current critic, the critic's encoder a copy of the actor's, max_grad_norm 0.5, one training set
+reused every epoch, and under fp16 the clip on the loss-scaled gradients.
 
 Usage:
     python ppo.py --env tsp100 --seed 42
@@ -327,11 +326,11 @@ if __name__ == "__main__":
                 instance = generate(env, batch_size, device, generator)
 
             # ROLLOUT: one sample per instance at T = 1, without gradients, one minibatch at a time. In
-            # train mode batch norm normalizes with the statistics of the instances in one
-            # forward pass, so each minibatch is sampled in a pass of its own, and its old
-            # log-likelihoods are scored with that same composition by the scorer the updates use: the
-            # ratio compares each trajectory with the policy that drew it, and is exactly 1 at the
-            # first update in any precision. (--rl4co: the whole batch in one pass, as RL4CO does.)
+            # train mode batch norm normalizes with the statistics of the instances in one forward pass, so
+            # each minibatch is sampled in a pass of its own, and its old log-likelihoods are scored with
+            # that same composition by the scorer the updates use: the ratio compares each trajectory with
+            # the policy that drew it, and is exactly 1 at the first update in any precision. (--rl4co: the
+            # whole batch in one pass, as RL4CO does.)
             minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)  # (b,) each
             mb_instances = [index_instances(instance, mb) for mb in minibatches]  # gathered once for K epochs
             with torch.no_grad(), autocast():
