@@ -232,7 +232,7 @@ def table4(runs, envs):
     lines = ["### Table 4: validation cost against wall-clock training time (best val cost reached by then, "
              "mean over seeds)", "", "Times are the runs' own (`charts/wall_time_s`); they compare only runs "
              "made on the same hardware, one at a time.", "",
-             "| env | method | epochs | total hours | by 1/4 | by 1/2 | by all of the shortest method's time |",
+             "| env | method | epochs | training minutes | by 1/4 | by 1/2 | by all of the shortest method's time |",
              "|---|---|---|---|---|---|---|"]
     for env in envs:
         groups = defaultdict(list)
@@ -251,7 +251,7 @@ def table4(runs, envs):
                 reached = [min((c for h, c in s if h <= share * shortest), default=None) for s in group]
                 cells.append("–" if None in reached else f"{statistics.mean(reached):.3f}")
             total = statistics.mean(s[-1][0] for s in group)
-            lines.append(f"| {env} | {algo} | {epochs} | {total:.2f} | " + " | ".join(cells) + " |")
+            lines.append(f"| {env} | {algo} | {epochs} | {60 * total:.1f} | " + " | ".join(cells) + " |")
     return lines
 
 

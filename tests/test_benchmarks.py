@@ -160,8 +160,8 @@ def test_report_tables_hold_the_numbers_put_in(tmp_path, monkeypatch):
     assert "| tsp20 | grpo | 2-3/4 | 4.100 ± 0.141 |" in report and "| tsp20 | reinforce | 0/4 | 5.500 (1 seed) |" in report
     # Table 4: POMO's 4 epochs took 2 h, the shortest; GRPO (1 h per epoch) had finished 0, 1 and 2 epochs by
     # 0.5, 1 and 2 h: no value yet, then the best of epoch 0 (mean of 5.0 and 5.2), then of epochs 0-1.
-    assert "| tsp20 | pomo | 4 | 2.00 | 6.100 | 5.050 | 4.700 |" in report
-    assert "| tsp20 | grpo | 4 | 4.00 | – | 5.100 | 4.650 |" in report
+    assert "| tsp20 | pomo | 4 | 120.0 | 6.100 | 5.050 | 4.700 |" in report
+    assert "| tsp20 | grpo | 4 | 240.0 | – | 5.100 | 4.650 |" in report
 
 
 def test_matched_epoch_rule_takes_the_first_epoch_with_at_least_the_target_updates():
