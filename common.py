@@ -289,7 +289,7 @@ class Cache(NamedTuple):
     """Per-instance decoder tensors, computed once from the node embeddings. The keys are stored
     pre-scaled, the glimpse keys transposed, so a decoding step needs no copy of them."""
     nodes: torch.Tensor  # (B, n, D) node embeddings
-    graph: torch.Tensor  # (B, 1, D) projected graph embedding (fixed context)
+    graph: Optional[torch.Tensor]  # (B, 1, D) projected graph embedding (fixed context); None without one
     first_context: Optional[torch.Tensor]  # (B, n, D) TSP: each node's share of the step query as first node
     last_context: torch.Tensor  # (B, n, D) each node's share of the step query as the current node
     glimpse_key: torch.Tensor  # (B, H, D/H, n) transposed, times 1/sqrt(D/H)
@@ -384,10 +384,7 @@ class AttentionModel(nn.Module):
         batch, n, dim = x.shape
         glimpse_key, glimpse_val, logit_key = self.project_nodes(x).chunk(3, dim=-1)  # 3 x (B, n, D)
         split_heads = lambda t: t.view(batch, n, self.n_heads, -1).transpose(1, 2)  # noqa: E731 (B, H, n, D/H)
-        if self.graph_context:
-            graph = self.project_graph(x.mean(1, keepdim=True))  # (B, 1, D)
-        else:
-            graph = x.new_zeros(batch, 1, dim)  # (B, 1, D)
+        graph = self.project_graph(x.mean(1, keepdim=True)) if self.graph_context else None  # (B, 1, D)
         # The step query is linear in the context's node embeddings: project every node once here,
         # and a decoding step gathers rows instead of multiplying a (B, M, 2D) context each step.
         weight = self.project_step.weight  # (D, context_dim)
@@ -423,7 +420,7 @@ class AttentionModel(nn.Module):
         else:  # last node and remaining capacity
             capacity_weight = self.project_step.weight[:, -1].to(cache.nodes.dtype)  # (D,)
             step = pick(cache.last_context, last) + (1.0 - used)[..., None].to(cache.nodes.dtype) * capacity_weight
-        query = cache.graph + step  # (B, M, D)
+        query = step if cache.graph is None else cache.graph + step  # (B, M, D)
         num_q = query.shape[1]
         query = query.view(batch, num_q, self.n_heads, -1).transpose(1, 2)  # (B, H, M, D/H)
         # The one place the feasibility mask becomes -inf, shared by the glimpse and the logits.

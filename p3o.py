@@ -304,13 +304,16 @@ if __name__ == "__main__":
                     rollout = policy(instance, "sample", 2, temperature=temperature)
                     actions, old_log_likelihood = rollout.actions, rollout.log_likelihood  # (B, 2, T), (B, 2)
                 else:
-                    parts = [policy(mb_instance, "sample", 2, temperature=temperature,
-                                    need_log_likelihood=False).actions for mb_instance in mb_instances]  # (b, 2, T_j)
+                    # One encoder pass per minibatch serves its sampling and its old log-likelihoods.
+                    caches = [policy.encode(mb_instance) for mb_instance in mb_instances]
+                    parts = [policy.decode(mb_instance, cache, "sample", 2, temperature=temperature,
+                                           need_log_likelihood=False).actions
+                             for mb_instance, cache in zip(mb_instances, caches)]  # (b, 2, T_j)
                     actions = merge_minibatches(parts, minibatches, batch_size)  # (B, 2, T)
                     old_log_likelihood = torch.empty(actions.shape[:2], device=device)  # (B, 2)
-                    for mb, mb_instance in zip(minibatches, mb_instances):
-                        old_log_likelihood[mb] = policy(mb_instance, actions=actions[mb],
-                                                        temperature=temperature).log_likelihood
+                    for mb, mb_instance, cache in zip(minibatches, mb_instances, caches):
+                        old_log_likelihood[mb] = policy.score(mb_instance, cache, actions[mb],
+                                                              temperature=temperature).log_likelihood
             cost = tour_cost(env, instance, actions)  # (B, 2)
 
             # ADVANTAGES over the full batch

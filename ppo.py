@@ -338,12 +338,14 @@ if __name__ == "__main__":
                     rollout = policy(instance, "sample")
                     actions, old_log_likelihood = rollout.actions, rollout.log_likelihood  # (B, 1, T), (B, 1)
                 else:
-                    parts = [policy(mb_instance, "sample", need_log_likelihood=False).actions
-                             for mb_instance in mb_instances]  # (b, 1, T_j)
+                    # One encoder pass per minibatch serves its sampling and its old log-likelihoods.
+                    caches = [policy.encode(mb_instance) for mb_instance in mb_instances]
+                    parts = [policy.decode(mb_instance, cache, "sample", 1, need_log_likelihood=False).actions
+                             for mb_instance, cache in zip(mb_instances, caches)]  # (b, 1, T_j)
                     actions = merge_minibatches(parts, minibatches, batch_size)  # (B, 1, T)
                     old_log_likelihood = torch.empty(actions.shape[:2], device=device)  # (B, 1)
-                    for mb, mb_instance in zip(minibatches, mb_instances):
-                        old_log_likelihood[mb] = policy(mb_instance, actions=actions[mb]).log_likelihood
+                    for mb, mb_instance, cache in zip(minibatches, mb_instances, caches):
+                        old_log_likelihood[mb] = policy.score(mb_instance, cache, actions[mb]).log_likelihood
                 old_value = torch.empty(batch_size, device=device)  # (B,), per minibatch: the critic has batch norm too
                 for mb, mb_instance in zip(minibatches, mb_instances):
                     old_value[mb] = critic(mb_instance)
