@@ -6,9 +6,11 @@ What is here (read top to bottom):
   2. the dynamics: a small `State`, `init_state`, `step_state` (feasibility mask), `tour_cost`
      and `check_tours` (raises on an invalid solution);
   3. the Attention Model (Kool, van Hoof & Welling, "Attention, Learn to Solve Routing Problems!",
-     ICLR 2019): encoder, step-by-step decoder (sampling / greedy / forced start nodes) and a
-     parallel scorer that re-evaluates given actions in one pass;
-  4. the greedy evaluator.
+     ICLR 2019): encoder, the textbook decoding step and the fast one the code runs (a test
+     compares them), and the policy API the five scripts use: `sample`, `greedy`, `score`;
+  4. the greedy evaluator;
+  5. the run machinery: arguments and resume, the loop state, the guarded update, checkpoints,
+     stop signals and the final test. Losses, advantages, baselines and critics live in the scripts.
 
 Conventions. An instance batch is a dict of tensors: TSP {"locs": (B, n, 2)}; CVRP
 {"locs": (B, n + 1, 2), "demand": (B, n + 1)} with node 0 the depot (demand 0) and demands divided
@@ -18,18 +20,23 @@ one copy of its cached keys. `feasible` is True where a node may be chosen. Cost
 length (lower is better); the scripts define reward = -cost where they need one.
 """
 
+import json
 import math
 import os
 import random
 import re
+import signal
 import sys
-from dataclasses import dataclass
+import time
+from dataclasses import asdict, dataclass, field
 from typing import NamedTuple, Optional
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+import tyro
+from torch.utils.tensorboard import SummaryWriter
 
 # ---------------------------------------------------------------------------------------------
 # 1. Environments, generators, fixed datasets
@@ -272,11 +279,9 @@ class EncoderLayer(nn.Module):
 
     def forward(self, x):  # (B, n, D)
         batch, n, dim = x.shape
-        # The linear layers run on the (B*n, D) token matrix, so their outputs are plain tensors
-        # and not views: the in-place ReLU and residual adds below then cost autograd nothing
-        # (a linear's backward does not need its output; in place on a view, it would add copies).
-        # In place, no fresh activation is allocated: on a CPU each costs page faults, and this
-        # saved ~20% of the encoder's no-grad time at batch 128.
+        # Speed: the linear layers run on the (B*n, D) token matrix, so their outputs are plain
+        # tensors, not views, and the in-place ReLU and residual adds cost autograd nothing (a
+        # linear's backward does not need its output) and allocate no fresh activation.
         tokens = x.reshape(batch * n, dim)  # (B*n, D)
         q, k, v = self.qkv(tokens).view(batch, n, 3, self.n_heads, -1).permute(2, 0, 3, 1, 4)  # 3 x (B, H, n, d)
         heads = F.scaled_dot_product_attention(q, k, v)  # (B, H, n, d)
@@ -409,7 +414,7 @@ class AttentionModel(nn.Module):
         batch, n, dim = cache.nodes.shape
 
         def pick(table, idx):  # rows idx (B, M) of table (B, n, D) -> (B, M, D)
-            # A flat index_select: several times faster than gather with an expanded index on a CPU.
+            # Speed: a flat index_select is much faster than gather with an expanded index on a CPU.
             flat_idx = (idx + cache.row_offset).view(-1)  # (B*M,)
             return table.reshape(batch * n, dim).index_select(0, flat_idx).view(*idx.shape, dim)
 
@@ -425,12 +430,10 @@ class AttentionModel(nn.Module):
         query = query.view(batch, num_q, self.n_heads, -1).transpose(1, 2)  # (B, H, M, D/H)
         # The one place the feasibility mask becomes -inf, shared by the glimpse and the logits.
         mask = torch.where(feasible, 0.0, float("-inf"))  # (B, M, n) float32
-        # Glimpse: multi-head attention of the query over the feasible nodes only. The step loop
-        # (a few queries per head) runs two matmuls against the pre-transposed keys: on a CPU
-        # they beat the fused kernel (0.20 ms vs 0.40 ms per step at B=128, n=50). Scoring (M*T
-        # queries) takes the fused kernel, which does not store the (B, H, M*T, n) attention
-        # weights for the backward pass: with two matmuls there, a tsp100 batch of 256 x 4 took
-        # 5.8 s instead of 3.1 s (encoder and scoring, forward and backward).
+        # Glimpse: multi-head attention of the query over the feasible nodes only. Speed: the step
+        # loop (a few queries per head) runs two matmuls against the pre-transposed keys, which beat
+        # the fused kernel there; scoring (M*T queries) takes the fused kernel, which does not store
+        # the (B, H, M*T, n) attention weights for the backward pass (README: performance).
         attn_mask = mask[:, None].to(query.dtype)  # (B, 1, M, n)
         if fused:
             key = cache.glimpse_key.transpose(2, 3).contiguous()  # (B, H, n, D/H), the layout the kernel needs
@@ -452,6 +455,43 @@ class AttentionModel(nn.Module):
         """Log-probs over nodes at `temperature`, float32 (B, M, n); arguments as in `logits`."""
         logits = self.logits(cache, first, last, used, at_start, feasible, fused)
         return torch.log_softmax(logits / temperature if temperature != 1.0 else logits, dim=-1)
+
+    def textbook_log_probs(self, nodes, first, last, used, at_start, feasible):
+        """The same decoding step as `log_probs`, written out from Kool et al.'s definition without
+        the cache's speed-ups (pre-projected context rows, pre-scaled and transposed keys): context
+        -> projection -> multi-head glimpse -> tanh-clipped logits -> log-softmax. Slow; the tests
+        compare the two. nodes (B, n, D) from the encoder; the other arguments as in `logits`."""
+        batch, n, dim = nodes.shape
+        rows = lambda idx: nodes.gather(1, idx[..., None].expand(-1, -1, dim))  # noqa: E731 (B, M, D)
+        if self.env.problem == "tsp":
+            context = torch.cat([rows(first), rows(last)], -1)  # (B, M, 2D)
+            context = torch.where(at_start[..., None], self.placeholder, context)
+        else:
+            context = torch.cat([rows(last), (1 - used)[..., None]], -1)  # (B, M, D + 1)
+        query = self.project_step(context)  # (B, M, D)
+        if self.graph_context:
+            query = query + self.project_graph(nodes.mean(1, keepdim=True))
+        key, value, logit_key = self.project_nodes(nodes).chunk(3, -1)  # 3 x (B, n, D)
+        split = lambda t: t.view(batch, -1, self.n_heads, dim // self.n_heads).transpose(1, 2)  # noqa: E731 (B, H, *, D/H)
+        compat = split(query) @ split(key).transpose(-1, -2) / math.sqrt(dim // self.n_heads)  # (B, H, M, n)
+        attention = compat.masked_fill(~feasible[:, None], float("-inf")).softmax(-1)  # (B, H, M, n)
+        glimpse = self.project_out((attention @ split(value)).transpose(1, 2).reshape(batch, -1, dim))  # (B, M, D)
+        logits = self.tanh_clipping * torch.tanh(glimpse @ logit_key.transpose(1, 2) / math.sqrt(dim))  # (B, M, n)
+        return logits.masked_fill(~feasible, float("-inf")).log_softmax(-1)
+
+    # -- the policy API: sample, greedy, score -----------------------------------------------------
+    def sample(self, instance: dict, num_traj: int = 1, multistart: bool = False, temperature: float = 1.0,
+               cache: Optional[Cache] = None, need_log_likelihood: bool = True) -> Decoded:
+        """M = num_traj solutions per instance drawn from the policy at `temperature` (`decode`).
+        cache: from `encode`, to share one encoder pass with `score`; None encodes here."""
+        cache = self.encode(instance) if cache is None else cache
+        return self.decode(instance, cache, "sample", num_traj, multistart, temperature, need_log_likelihood)
+
+    def greedy(self, instance: dict, num_traj: int = 1, multistart: bool = False, cache: Optional[Cache] = None,
+               need_log_likelihood: bool = False) -> Decoded:
+        """M = num_traj argmax solutions per instance (`decode`); multistart: one per forced start."""
+        cache = self.encode(instance) if cache is None else cache
+        return self.decode(instance, cache, "greedy", num_traj, multistart, 1.0, need_log_likelihood)
 
     # -- step-by-step decoding -------------------------------------------------------------------
     def decode(self, instance: dict, cache: Cache, decode_type: str = "sample", num_traj: int = 1,
@@ -514,15 +554,15 @@ class AttentionModel(nn.Module):
         return Decoded(torch.stack(actions, -1), log_likelihood, torch.stack(entropy, -1), torch.stack(decisions, -1))
 
     # -- parallel scoring of given actions ------------------------------------------------------
-    def score(self, instance: dict, cache: Cache, actions: torch.Tensor, multistart: bool = False,
-              temperature: float = 1.0) -> Decoded:
+    def score(self, instance: dict, actions: torch.Tensor, multistart: bool = False, temperature: float = 1.0,
+              cache: Optional[Cache] = None) -> Decoded:
         """Log-likelihood (B, M), per-step entropy and decisions (B, M, T) of given actions (B, M, T).
 
         Every step's context and mask follow from the actions, so the dynamics are replayed
         without the model and all M*T decoding steps are scored in one batched pass. Returns the
         same values as `decode` gave when it produced these actions (to float32 rounding).
         """
-        env = self.env
+        env, cache = self.env, self.encode(instance) if cache is None else cache
         batch, num_traj, steps = actions.shape
         state = init_state(env, instance, num_traj)
         records = []
@@ -542,16 +582,6 @@ class AttentionModel(nn.Module):
             log_p_actions, entropy = log_p_actions[..., 1:], F.pad(entropy[..., 1:], (1, 0))
             decisions = F.pad(decisions[..., 1:], (1, 0))
         return Decoded(actions, log_p_actions.sum(-1), entropy, decisions)
-
-    def forward(self, instance: dict, decode_type: str = "sample", num_traj: int = 1,
-                multistart: bool = False, temperature: float = 1.0, actions=None,
-                need_log_likelihood: bool = True) -> Decoded:
-        """Encode, then decode (actions=None) or score the given actions (B, M, T)."""
-        cache = self.encode(instance)
-        if actions is None:
-            return self.decode(instance, cache, decode_type, num_traj, multistart, temperature,
-                               need_log_likelihood)
-        return self.score(instance, cache, actions, multistart, temperature)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -592,8 +622,7 @@ def evaluate(policy: AttentionModel, instances: dict, batch_size: int = 1024, de
                 if augment:
                     batch = dihedral8(batch)  # (8B, ...)
                 with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                    out = policy(batch, "greedy", num_traj=max(num_starts, 1), multistart=num_starts > 0,
-                                 need_log_likelihood=False)
+                    out = policy.greedy(batch, max(num_starts, 1), multistart=num_starts > 0)
                 check_tours(env, batch, out.actions)
                 cost = tour_cost(env, batch, out.actions).min(dim=1).values  # (B or 8B,) best start
                 costs.append(cost.view(-1, size).min(dim=0).values.cpu())  # (B,) best transform
@@ -604,8 +633,241 @@ def evaluate(policy: AttentionModel, instances: dict, batch_size: int = 1024, de
 
 
 # ---------------------------------------------------------------------------------------------
-# 5. Small run utilities shared by the scripts
+# 5. Run machinery shared by the five scripts
 # ---------------------------------------------------------------------------------------------
+
+def fail(message: str):
+    """Bad input: one line on stderr, exit status 2, before any work."""
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def check_args(args, names, ok, expected: str) -> None:
+    """fail() naming the first field in `names` whose value is not ok(value)."""
+    for name in names:
+        if not ok(getattr(args, name)):
+            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is invalid: expected {expected}")
+
+
+class Run(NamedTuple):
+    script: str  # "grpo.py"
+    path: str  # runs/<env>__<exp_name>__<seed>__<unix time>, or the --resume folder
+    env: Env
+    device: torch.device
+    amp_dtype: Optional[torch.dtype]  # autocast dtype; None = plain float32
+    resumed: Optional[dict]  # last.pt of the run being resumed; None for a new run
+
+
+# What a resumed run keeps (with a script's own `keep`): its data, batch position and model shape.
+RESUME_KEEPS = ("env", "train_size", "batch_size", "n_layers", "n_heads", "embed_dim", "normalization")
+
+
+def parse_args(Args, script_file: str, keep: tuple = ()):
+    """tyro.cli(Args), the --resume merge and the checks all five scripts share -> (args, Run).
+
+    --resume: the run's saved flags are the defaults and flags given now override them (e.g.
+    --epochs); RESUME_KEEPS + keep must not change. Bad input exits 2 with one message.
+    """
+    script = os.path.basename(script_file)
+    args, resumed = tyro.cli(Args), None
+    if args.resume:
+        last = os.path.join(args.resume, "last.pt")
+        try:
+            resumed = torch.load(last, map_location="cpu", weights_only=True)
+            saved = {k: v for k, v in resumed["args"].items() if k in Args.__dataclass_fields__}
+        except Exception as error:  # missing, truncated or foreign file: say which
+            fail(f"--resume {args.resume}: cannot read {last} ({type(error).__name__}: {error})")
+        if resumed.get("script") != script:
+            fail(f"--resume {args.resume} is a run of {resumed.get('script')}, not {script}: resume it with that script")
+        args = tyro.cli(Args, default=Args(**{**saved, "resume": args.resume}))
+        for name in RESUME_KEEPS + tuple(keep):
+            if getattr(args, name) != saved[name]:
+                fail(f"--{name.replace('_', '-')} {getattr(args, name)} does not match the run in --resume "
+                     f"{args.resume}, which has {saved[name]}: a resumed run keeps its env, epoch and model size")
+    try:
+        env = make_env(args.env)
+        device, amp_dtype = resolve_device(args.device, args.dtype)
+        check_writable_dir(args.resume or args.run_dir)
+    except ValueError as error:
+        fail(str(error))
+    args.eval_batch_size = args.eval_batch_size or (1024 if device.type == "cuda" else 128)
+    check_args(args, ("epochs", "train_size", "batch_size", "val_size", "test_size", "eval_batch_size", "n_layers",
+                      "n_heads", "embed_dim", "max_consecutive_skips"), lambda v: v >= 1, "an integer >= 1")
+    for name in ("val_size", "test_size"):
+        if getattr(args, name) > 10_000:
+            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is too large: the fixed sets have 10000 instances")
+    if args.embed_dim % args.n_heads:
+        fail(f"--embed-dim {args.embed_dim} is invalid with --n-heads {args.n_heads}: expected a multiple of it")
+    if not args.lr >= 0 or not args.max_grad_norm > 0:
+        fail(f"--lr {args.lr} / --max-grad-norm {args.max_grad_norm} are invalid: expected lr >= 0 and "
+             "max-grad-norm > 0")
+    path = args.resume or os.path.join(args.run_dir, f"{env.name}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    return args, Run(script, path, env, device, amp_dtype, resumed)
+
+
+def minibatch_count(args) -> int:
+    """k = 1 / args.minibatch_fraction; exits 2 unless k is an integer that divides the batch size
+    and the epoch's last batch (if smaller) has at least k instances."""
+    fraction, last_batch = args.minibatch_fraction, args.train_size % args.batch_size
+    k = round(1 / fraction) if 0 < fraction <= 1 else 0
+    if not 0 < fraction <= 1 or abs(k * fraction - 1) > 1e-9 or args.batch_size % k or 0 < last_batch < k:
+        fail(f"--minibatch-fraction {fraction} is invalid with --batch-size {args.batch_size}: "
+             "expected 1/k for an integer k that divides the batch size (e.g. 1, 0.5, 0.25)"
+             + (f", and a last batch (here {last_batch}) of at least k instances" if last_batch else ""))
+    return k
+
+
+def build_policy(env: Env, args, **kwargs) -> AttentionModel:
+    """The AM of the run's size (args.embed_dim, n_layers, n_heads, normalization); kwargs go to it."""
+    return AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization, **kwargs)
+
+
+@dataclass
+class LoopState:
+    """Where a run stands. Saved in last.pt as it is (`state_dict`), restored from it on resume."""
+
+    epoch: int = 0  # the next epoch to run
+    batch: int = 0  # the next batch of that epoch
+    gradient_updates: int = 0  # optimizer steps taken
+    instances: int = 0  # training instances seen
+    skipped_updates: int = 0  # updates with a non-finite loss or gradient, not applied
+    scaler_skips: int = 0  # fp16 overflows: steps the GradScaler skipped
+    best_val_cost: float = math.inf
+    best_epoch: int = -1
+    wall_time_s: float = 0.0  # training time of the run over all its sessions
+    epoch_costs: list = field(default_factory=list)  # mean sampled cost of each batch of the epoch so far
+
+    def __post_init__(self):  # not fields, so not saved
+        self.clock_start, self.skips_in_a_row = time.time() - self.wall_time_s, 0
+
+    def wall_time(self) -> float:
+        return time.time() - self.clock_start
+
+    def state_dict(self) -> dict:
+        return {**asdict(self), "wall_time_s": self.wall_time()}
+
+
+def restore(run: Run, generator: torch.Generator, optimizer, scaler, **modules) -> LoopState:
+    """A new run: a fresh LoopState. A resumed one: each module (model=policy, critic=...) from its
+    key in last.pt, the optimizer, the scaler, every random state and the loop state."""
+    if run.resumed is None:
+        return LoopState()
+    for key, module in modules.items():
+        module.load_state_dict(run.resumed[key])
+    optimizer.load_state_dict(run.resumed["optimizer"])
+    scaler.load_state_dict(run.resumed["scaler"])
+    set_rng_state(run.resumed["rng"], generator)
+    return LoopState(**run.resumed["loop"])
+
+
+def open_writer(run: Run, args, loop: LoopState) -> SummaryWriter:
+    """TensorBoard writer of the run, with the hyperparameters as a markdown table."""
+    # purge_step hides the batch scalars a killed run logged after its last checkpoint.
+    writer = SummaryWriter(run.path, purge_step=loop.instances + 1 if run.resumed else None)
+    table = "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+    return writer
+
+
+def install_stop_handlers() -> list:
+    """SIGINT/SIGTERM (Ctrl-C, a preempted node) append to the returned list; the loop then stops
+    at the end of the batch with last.pt saved (`stop_run`). A second signal stops at once."""
+    received = []
+
+    def request_stop(signum, frame):
+        if received:
+            raise KeyboardInterrupt
+        received.append(signum)
+        print(f"{signal.Signals(signum).name} received: stopping after this batch (send again to stop at once)",
+              flush=True)
+
+    signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGTERM, request_stop)
+    return received
+
+
+def stop_run(run: Run, writer: SummaryWriter, received: list):
+    """After a stop signal, with last.pt saved: say how to continue, exit 128 + the signal."""
+    writer.close()
+    last = os.path.join(run.path, "last.pt")
+    print(f"stopped: saved {last}; continue with: python {run.script} --resume {run.path}")
+    sys.exit(128 + received[0])
+
+
+def backward_and_clip(loss, parameters, optimizer, scaler, max_grad_norm: float, clip_scaled: bool = False):
+    """zero_grad, backward of the loss (loss-scaled under fp16), clip: the gradient norm before the
+    clip. The clip acts on the true gradients, or with clip_scaled on the fp16-scaled ones (RL4CO)."""
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    if not clip_scaled:
+        scaler.unscale_(optimizer)
+    grad_norm = torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
+    if clip_scaled:
+        scaler.unscale_(optimizer)  # RL4CO: unscaled after the clip (Lightning's optimizer_step)
+    return grad_norm
+
+
+def update_is_finite(loss, grad_norm, scaler, loop: LoopState, max_in_a_row: int, epoch: int, batch: int) -> bool:
+    """True when the loss and the gradient are finite: the caller steps. Otherwise the update is
+    skipped instead of poisoning the weights, and counted. Under fp16 a finite loss with non-finite
+    gradients is an overflow (the GradScaler halves its scale), fatal once the scale has collapsed;
+    anything else is a skipped update, fatal after max_in_a_row in a row. One host sync."""
+    if torch.isfinite(loss) and torch.isfinite(grad_norm):
+        loop.skips_in_a_row = 0
+        return True
+    if scaler.is_enabled() and torch.isfinite(loss):
+        loop.scaler_skips += 1
+        check_loss_scale(scaler, loop.scaler_skips, f"epoch {epoch}, batch {batch}")
+        return False
+    loop.skipped_updates, loop.skips_in_a_row = loop.skipped_updates + 1, loop.skips_in_a_row + 1
+    if loop.skips_in_a_row >= max_in_a_row:
+        sys.exit(f"error: {loop.skips_in_a_row} updates in a row had a non-finite loss or gradient (epoch {epoch}, "
+                 f"batch {batch}); stopping. They did not change the weights; last.pt and best.pt hold the last "
+                 "good epoch. Try a lower --lr or --dtype fp32.")
+    return False
+
+
+def save_last(run: Run, args, loop: LoopState, generator, optimizer, scaler, **state_dicts) -> None:
+    """last.pt: everything a resumed run needs to continue where this one stands (state_dicts:
+    model=..., and a script's own parts), written atomically."""
+    save_atomic({**state_dicts, "args": asdict(args), "script": run.script, "epoch": loop.epoch - (loop.batch == 0),
+                 "gradient_updates": loop.gradient_updates, "optimizer": optimizer.state_dict(),
+                 "scaler": scaler.state_dict(), "loop": loop.state_dict(), "rng": rng_state(generator)},
+                os.path.join(run.path, "last.pt"))
+
+
+def save_best(run: Run, args, loop: LoopState, **state_dicts) -> None:
+    """best.pt: the weights (state_dicts) at the best validation cost so far, written atomically."""
+    save_atomic({**state_dicts, "args": asdict(args), "script": run.script, "epoch": loop.best_epoch,
+                 "gradient_updates": loop.gradient_updates, "val_cost": loop.best_val_cost},
+                os.path.join(run.path, "best.pt"))
+
+
+def load_best(run: Run, args, **kwargs):
+    """(the policy of best.pt, read back from disk, on the run's device; the checkpoint dict)."""
+    best = torch.load(os.path.join(run.path, "best.pt"), map_location=run.device, weights_only=True)
+    policy = build_policy(run.env, args, **kwargs)
+    policy.load_state_dict(best["model"])
+    return policy.to(run.device), best
+
+
+def finish_run(run: Run, args, loop: LoopState, writer: SummaryWriter, best: dict, test_cost: float, **more) -> None:
+    """Log test/cost, write result.json (more: a script's extra test results), print the summary."""
+    writer.add_scalar("test/cost", test_cost, best["epoch"])
+    wall_time = loop.wall_time()
+    result = {"env": run.env.name, "algorithm": args.exp_name, "seed": args.seed, "best_epoch": best["epoch"],
+              "best_val_cost": best["val_cost"], "test_cost": test_cost, **more,
+              "gradient_updates": loop.gradient_updates, "skipped_updates": loop.skipped_updates,
+              "scaler_skips": loop.scaler_skips, "instances": loop.instances, "wall_time_s": wall_time,
+              "args": asdict(args)}
+    with open(os.path.join(run.path, "result.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    extra = "".join(f"{key} {value:.4f}, " for key, value in more.items())
+    print(f"{run.env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} ({extra}best epoch "
+          f"{best['epoch']}, val {best['val_cost']:.4f}), {loop.gradient_updates} gradient updates, "
+          f"{wall_time:.0f}s -> {run.path}")
+    writer.close()
+
 
 def resolve_device(device: str, dtype: str):
     """('auto' | 'cpu' | 'cuda[:i]', 'auto' | 'fp32' | 'fp16' | 'bf16') -> (torch.device, autocast dtype

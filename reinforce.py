@@ -18,23 +18,21 @@ Usage:
 """
 
 import copy
-import json
+import copy
 import math
 import os
 import random
-import signal
-import sys
 import time
-from dataclasses import asdict, dataclass
+from collections import defaultdict
+from dataclasses import dataclass
 from typing import Literal, Optional
 
 import numpy as np
 import torch
-import tyro
-from torch.utils.tensorboard import SummaryWriter
 
-from common import (AttentionModel, check_loss_scale, check_writable_dir, evaluate, generate, kool_dataset, make_env,
-                    mean_over_decisions, resolve_device, rng_state, save_atomic, set_rng_state, tour_cost)
+from common import evaluate, generate, index_instances, kool_dataset, mean_over_decisions, merge_minibatches, tour_cost
+from common import backward_and_clip, build_policy, check_args, fail, finish_run, install_stop_handlers, load_best
+from common import minibatch_count, open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
 
 
 @dataclass
@@ -177,7 +175,7 @@ class RolloutBaseline:
             self.ema = ema = exponential_baseline(self.ema, cost.mean(), self.args.bl_ema_beta)
         if alpha > 0.0:
             with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.amp_dtype is not None):
-                actions = self.policy(instance, "greedy", need_log_likelihood=False).actions  # (B, 1, T)
+                actions = self.policy.greedy(instance).actions  # (B, 1, T)
             rollout = tour_cost(self.env, instance, actions)[:, 0]  # (B,)
         return alpha * rollout + (1.0 - alpha) * ema
 
@@ -196,63 +194,24 @@ class RolloutBaseline:
                 "ema": self.ema, "generator": self.generator.get_state()}
 
 
-def fail(message: str):
-    """Bad input: one line on stderr, exit status 2, before any work."""
-    print(f"error: {message}", file=sys.stderr)
-    sys.exit(2)
-
-
 if __name__ == "__main__":
-    script = os.path.basename(__file__)
-    args = tyro.cli(Args)
-    resumed = None
-    if args.resume:
-        # The resumed run's flags are the defaults; flags given now override them (e.g. --epochs).
-        try:
-            resumed = torch.load(os.path.join(args.resume, "last.pt"), map_location="cpu", weights_only=True)
-            saved_args = {k: v for k, v in resumed["args"].items() if k in Args.__dataclass_fields__}
-        except Exception as error:  # missing, truncated or foreign file: say which
-            fail(f"--resume {args.resume}: cannot read {os.path.join(args.resume, 'last.pt')} ({type(error).__name__}: {error})")
-        if resumed.get("script") != script:
-            fail(f"--resume {args.resume} is a run of {resumed.get('script')}, not {script}: resume it with that script")
-        args = tyro.cli(Args, default=Args(**{**saved_args, "resume": args.resume}))
-        for name in ("env", "train_size", "batch_size", "n_layers", "n_heads", "embed_dim", "normalization"):
-            if getattr(args, name) != saved_args[name]:
-                fail(f"--{name.replace('_', '-')} {getattr(args, name)} does not match the run in --resume {args.resume}, "
-                     f"which has {saved_args[name]}: a resumed run keeps its env, epoch and model size")
-    try:
-        env = make_env(args.env)
-        device, amp_dtype = resolve_device(args.device, args.dtype)
-        check_writable_dir(args.resume or args.run_dir)
-    except ValueError as error:
-        fail(str(error))
-    args.eval_batch_size = args.eval_batch_size or (1024 if device.type == "cuda" else 128)
-    for name in ("epochs", "train_size", "batch_size", "val_size", "test_size", "eval_batch_size", "n_layers", "n_heads",
-                 "embed_dim", "max_consecutive_skips"):
-        if getattr(args, name) < 1:
-            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is invalid: expected an integer >= 1")
-    for name in ("val_size", "test_size"):
-        if getattr(args, name) > 10_000:
-            fail(f"--{name.replace('_', '-')} {getattr(args, name)} is too large: the fixed sets have 10000 instances")
-    if args.embed_dim % args.n_heads:
-        fail(f"--embed-dim {args.embed_dim} is invalid with --n-heads {args.n_heads}: expected a multiple of it")
-    if not args.lr >= 0 or not args.max_grad_norm > 0:
-        fail(f"--lr {args.lr} / --max-grad-norm {args.max_grad_norm} are invalid: expected lr >= 0 and max-grad-norm > 0")
+    args, run = parse_args(Args, __file__)
+    env, device, amp_dtype = run.env, run.device, run.amp_dtype
     if args.rl4co:  # the paper's RL4CO runs (README: RL4CO behaviour)
         args.rl4co_eval_mode = True
         print("--rl4co: --rl4co-eval-mode")
     # Algorithm specific checks
-    if args.bl_eval_size < 1:
-        fail(f"--bl-eval-size {args.bl_eval_size} is invalid: expected an integer >= 1")
+    check_args(args, ["bl_eval_size"], lambda v: v >= 1, "an integer >= 1")
     if not 0 <= args.bl_ema_beta < 1 or not 0 < args.bl_alpha < 1 or args.bl_warmup_epochs < 0:
-        fail(f"--bl-ema-beta {args.bl_ema_beta}, --bl-alpha {args.bl_alpha}, --bl-warmup-epochs {args.bl_warmup_epochs}: "
-             "expected beta in [0, 1), alpha in (0, 1), warm-up epochs >= 0")
+        fail(f"--bl-ema-beta {args.bl_ema_beta}, --bl-alpha {args.bl_alpha}, --bl-warmup-epochs "
+             f"{args.bl_warmup_epochs}: expected beta in [0, 1), alpha in (0, 1), warm-up epochs >= 0")
+    # GRADIENT UPDATES: one per batch
     args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
     args.updates_per_batch = 1
     args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
-    run_path = args.resume or os.path.join(args.run_dir, f"{env.name}__{args.exp_name}__{args.seed}__{int(time.time())}")
-    print(f"{'resuming' if resumed else 'run'} {run_path}: {device}, autocast {amp_dtype}, {args.num_batches_per_epoch} "
-          f"batches/epoch, {args.updates_per_batch} gradient update(s)/batch, {args.total_gradient_updates} planned in total")
+    print(f"{'resuming' if run.resumed else 'run'} {run.path}: {device}, autocast {amp_dtype}, "
+          f"{args.num_batches_per_epoch} batches/epoch, {args.updates_per_batch} gradient update(s)/batch, "
+          f"{args.total_gradient_updates} planned in total")
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -263,58 +222,22 @@ if __name__ == "__main__":
     generator = torch.Generator(device).manual_seed(args.seed)
     val_set, test_set = kool_dataset(env, "val", args.val_size), kool_dataset(env, "test", args.test_size)
 
-    policy = AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization).to(device)
+    policy = build_policy(env, args).to(device)
     if args.compile:
         policy.encoder.compile()  # in place: checkpoints keep the plain parameter names
     optimizer = torch.optim.Adam(policy.parameters(), lr=args.lr)
     # fp16 needs loss scaling against gradient underflow; bf16 and fp32 do not.
     scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
     autocast = lambda: torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None)  # noqa: E731
-    baseline = RolloutBaseline(policy, env, args, device, amp_dtype, resumed and resumed["baseline"])
+    baseline = RolloutBaseline(policy, env, args, device, amp_dtype, run.resumed and run.resumed["baseline"])
+    # A resumed run takes the weights, the optimizer, every random state and the loop state from last.pt.
+    loop = restore(run, generator, optimizer, scaler, model=policy)
+    writer = open_writer(run, args, loop)
+    stop_signals = install_stop_handlers()  # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
 
-    # Loop state; a resumed run takes it, the weights and every random state from last.pt.
-    loop = {"epoch": 0, "batch": 0, "gradient_updates": 0, "instances": 0, "skipped_updates": 0, "scaler_skips": 0,
-            "best_val_cost": math.inf, "best_epoch": -1, "wall_time_s": 0.0, "epoch_costs": []}
-    if resumed:
-        policy.load_state_dict(resumed["model"])
-        optimizer.load_state_dict(resumed["optimizer"])
-        scaler.load_state_dict(resumed["scaler"])
-        loop = resumed["loop"]
-        set_rng_state(resumed["rng"], generator)
-    gradient_updates, instances, skipped_updates = loop["gradient_updates"], loop["instances"], loop["skipped_updates"]
-    scaler_skips = loop.get("scaler_skips", 0)
-    best_val_cost, best_epoch, epoch_costs = loop["best_val_cost"], loop["best_epoch"], loop["epoch_costs"]
-    # purge_step hides the batch scalars a killed run logged after its last checkpoint.
-    writer = SummaryWriter(run_path, purge_step=instances + 1 if resumed else None)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
-
-    def training_state(next_epoch, next_batch):
-        """Everything a resumed run needs to continue exactly where this one stands."""
-        state = {"epoch": next_epoch, "batch": next_batch, "gradient_updates": gradient_updates, "instances": instances,
-                "skipped_updates": skipped_updates, "scaler_skips": scaler_skips, "best_val_cost": best_val_cost, "best_epoch": best_epoch,
-                "wall_time_s": loop_start_wall + time.time() - start_time, "epoch_costs": epoch_costs}
-        return {"model": policy.state_dict(), "args": asdict(args), "script": script, "epoch": next_epoch - (next_batch == 0),
-                "gradient_updates": gradient_updates, "optimizer": optimizer.state_dict(), "scaler": scaler.state_dict(),
-                "baseline": baseline.state_dict(), "loop": state, "rng": rng_state(generator)}
-
-    # SIGINT/SIGTERM (Ctrl-C, a preempted node) stop at the end of the current batch with last.pt saved.
-    stop_signals = []
-
-    def request_stop(signum, frame):
-        if stop_signals:
-            raise KeyboardInterrupt  # a second signal stops at once
-        stop_signals.append(signum)
-        print(f"{signal.Signals(signum).name} received: stopping after this batch (send again to stop at once)", flush=True)
-
-    signal.signal(signal.SIGINT, request_stop)
-    signal.signal(signal.SIGTERM, request_stop)
-
-    skips_in_a_row, loop_start_wall = 0, loop["wall_time_s"]
-    start_time = time.time()
-    for epoch in range(loop["epoch"], args.epochs):
+    for epoch in range(loop.epoch, args.epochs):
         policy.train(not (args.rl4co_eval_mode and epoch > 0))
-        epoch_start = time.time()
-        first_batch = loop["batch"] if epoch == loop["epoch"] else 0
+        epoch_start, first_batch = time.time(), loop.batch if epoch == loop.epoch else 0
         for batch_idx in range(first_batch, args.num_batches_per_epoch):
             batch_start = time.time()
             batch_size = min(args.batch_size, args.train_size - batch_idx * args.batch_size)
@@ -325,59 +248,40 @@ if __name__ == "__main__":
             with autocast():
                 cache = policy.encode(instance)
                 with torch.no_grad():
-                    actions = policy.decode(instance, cache.detach(), "sample",
-                                            need_log_likelihood=False).actions  # (B, 1, T)
-                scored = policy.score(instance, cache, actions)  # log-likelihood (B, 1), entropy (B, 1, T)
+                    actions = policy.sample(instance, cache=cache.detach(), need_log_likelihood=False).actions  # (B, 1, T)
+                scored = policy.score(instance, actions, cache=cache)  # log-likelihood (B, 1), entropy (B, 1, T)
             cost = tour_cost(env, instance, actions)[:, 0]  # (B,)
 
             # ADVANTAGE AND UPDATE
             baseline_cost = baseline(instance, cost, epoch)  # (B,) or scalar
             loss, advantage = reinforce_loss(cost, baseline_cost, scored.log_likelihood[:, 0])
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.unscale_(optimizer)  # clip the true gradients, not the fp16-scaled ones
-            grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), args.max_grad_norm)
-            # A non-finite loss or gradient skips the step instead of poisoning the weights (one host
-            # sync per update). Under fp16 a finite loss with non-finite gradients is an overflow: the
-            # GradScaler skips the step and halves its scale; counted apart, and fatal once the scale
-            # has collapsed (then the gradients are not finite at any scale).
-            if torch.isfinite(loss) and torch.isfinite(grad_norm):
+            grad_norm = backward_and_clip(loss, policy.parameters(), optimizer, scaler, args.max_grad_norm)
+            # A non-finite loss or gradient skips the step and is counted (common.update_is_finite).
+            if update_is_finite(loss, grad_norm, scaler, loop, args.max_consecutive_skips, epoch, batch_idx):
                 scaler.step(optimizer)  # optimizer.step() at the current loss scale
-                gradient_updates += 1
-                skips_in_a_row = 0
-            elif scaler.is_enabled() and torch.isfinite(loss):
-                scaler_skips += 1
-                check_loss_scale(scaler, scaler_skips, f"epoch {epoch}, batch {batch_idx}")
-            else:
-                skipped_updates, skips_in_a_row = skipped_updates + 1, skips_in_a_row + 1
-                if skips_in_a_row >= args.max_consecutive_skips:
-                    sys.exit(f"error: {skips_in_a_row} updates in a row had a non-finite loss or gradient (epoch {epoch}, "
-                             f"batch {batch_idx}); stopping. They did not change the weights; last.pt and best.pt hold "
-                             f"the last good epoch. Try a lower --lr or --dtype fp32.")
+                loop.gradient_updates += 1
             scaler.update()
-            instances += batch_size
-
+            loop.instances += batch_size
             # LOGGING (the .item() calls sync with the GPU once per batch)
-            epoch_costs.append(cost.mean().item())
-            writer.add_scalar("charts/cost", epoch_costs[-1], instances)
-            writer.add_scalar("charts/gradient_updates", gradient_updates, instances)
-            writer.add_scalar("charts/skipped_updates", skipped_updates, instances)
-            writer.add_scalar("charts/scaler_skips", scaler_skips, instances)
-            writer.add_scalar("charts/instances", instances, instances)
-            writer.add_scalar("charts/temperature", 1.0, instances)
-            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], instances)
-            writer.add_scalar("charts/SPS", instances / (loop_start_wall + time.time() - start_time), instances)
-            writer.add_scalar("losses/policy_loss", loss.item(), instances)
-            writer.add_scalar("losses/grad_norm", grad_norm.item(), instances)
-            writer.add_scalar("losses/advantage_std", advantage.std().item() if batch_size > 1 else 0.0, instances)
-            writer.add_scalar("losses/entropy", mean_over_decisions(scored.entropy, scored.decisions).item(), instances)
+            loop.epoch_costs.append(cost.mean().item())
+            writer.add_scalar("charts/cost", loop.epoch_costs[-1], loop.instances)
+            writer.add_scalar("charts/gradient_updates", loop.gradient_updates, loop.instances)
+            writer.add_scalar("charts/skipped_updates", loop.skipped_updates, loop.instances)
+            writer.add_scalar("charts/scaler_skips", loop.scaler_skips, loop.instances)
+            writer.add_scalar("charts/instances", loop.instances, loop.instances)
+            writer.add_scalar("charts/temperature", 1.0, loop.instances)
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], loop.instances)
+            writer.add_scalar("charts/SPS", loop.instances / loop.wall_time(), loop.instances)
+            writer.add_scalar("losses/policy_loss", loss.item(), loop.instances)
+            writer.add_scalar("losses/grad_norm", grad_norm.item(), loop.instances)
+            writer.add_scalar("losses/advantage_std", advantage.std().item() if batch_size > 1 else 0.0, loop.instances)
+            writer.add_scalar("losses/entropy", mean_over_decisions(scored.entropy, scored.decisions).item(), loop.instances)
             # after the .item() syncs above, so on a GPU this is the batch's real time
-            writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), instances)
+            writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)
             if stop_signals:
-                save_atomic(training_state(epoch, batch_idx + 1), os.path.join(run_path, "last.pt"))
-                writer.close()
-                print(f"stopped: saved {os.path.join(run_path, 'last.pt')}; continue with: python {script} --resume {run_path}")
-                sys.exit(128 + stop_signals[0])
+                loop.epoch, loop.batch = epoch, batch_idx + 1
+                save_last(run, args, loop, generator, optimizer, scaler, model=policy.state_dict(), baseline=baseline.state_dict())
+                stop_run(run, writer, stop_signals)
 
         train_time = time.time() - epoch_start
         if device.type == "cuda":
@@ -385,35 +289,25 @@ if __name__ == "__main__":
         # VALIDATION, BASELINE UPDATE, CHECKPOINTS
         val_cost = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
         writer.add_scalar("val/cost", val_cost, epoch)
-        writer.add_scalar("val/cost_vs_updates", val_cost, gradient_updates)
+        writer.add_scalar("val/cost_vs_updates", val_cost, loop.gradient_updates)
         bl_info = baseline.epoch_callback(policy)
         for key, value in bl_info.items():
             writer.add_scalar(f"baseline/{key}", value, epoch)
-        writer.add_scalar("charts/wall_time_s", loop_start_wall + time.time() - start_time, epoch)  # x-axis of cost vs time
-        if val_cost < best_val_cost:
-            best_val_cost, best_epoch = val_cost, epoch
-            save_atomic({"model": policy.state_dict(), "args": asdict(args), "script": script, "epoch": epoch,
-                         "gradient_updates": gradient_updates, "val_cost": val_cost}, os.path.join(run_path, "best.pt"))
-        train_cost, epoch_costs = np.mean(epoch_costs), []
-        save_atomic(training_state(epoch + 1, 0), os.path.join(run_path, "last.pt"))  # the last thing in an epoch
-        print(f"epoch {epoch}: train cost {train_cost:.4f}, val cost {val_cost:.4f} "
-              f"(best {best_val_cost:.4f} @ {best_epoch}), baseline {'updated' if bl_info['updated'] else 'kept'} "
-              f"(p={bl_info['p_value']:.3g}), {gradient_updates} updates, "
+        writer.add_scalar("charts/wall_time_s", loop.wall_time(), epoch)  # x-axis of cost vs time
+        if val_cost < loop.best_val_cost:
+            loop.best_val_cost, loop.best_epoch = val_cost, epoch
+            save_best(run, args, loop, model=policy.state_dict())
+        train_cost, loop.epoch_costs = np.mean(loop.epoch_costs), []
+        loop.epoch, loop.batch = epoch + 1, 0
+        save_last(run, args, loop, generator, optimizer, scaler, model=policy.state_dict(),
+                  baseline=baseline.state_dict())  # the epoch's last act
+        print(f"epoch {epoch}: train cost {train_cost:.4f}, val cost {val_cost:.4f} (best {loop.best_val_cost:.4f} "
+              f"@ {loop.best_epoch}), baseline "
+              f"{'updated' if bl_info['updated'] else 'kept'} (p={bl_info['p_value']:.3g}), {loop.gradient_updates} updates, "
               f"{1000 * train_time / max(1, args.num_batches_per_epoch - first_batch):.0f} ms/batch, "
               f"epoch {time.time() - epoch_start:.1f}s", flush=True)
 
     # TEST: reload the best checkpoint from disk and evaluate it on the fixed test set
-    best = torch.load(os.path.join(run_path, "best.pt"), map_location=device, weights_only=True)
-    best_policy = AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization)
-    best_policy.load_state_dict(best["model"])
-    test_cost = evaluate(best_policy.to(device), test_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
-    writer.add_scalar("test/cost", test_cost, best["epoch"])
-    wall_time = loop_start_wall + time.time() - start_time
-    result = {"env": env.name, "algorithm": args.exp_name, "seed": args.seed, "best_epoch": best["epoch"],
-              "best_val_cost": best["val_cost"], "test_cost": test_cost, "gradient_updates": gradient_updates,
-              "skipped_updates": skipped_updates, "scaler_skips": scaler_skips, "instances": instances, "wall_time_s": wall_time, "args": asdict(args)}
-    with open(os.path.join(run_path, "result.json"), "w") as f:
-        json.dump(result, f, indent=2)
-    print(f"{env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} (best epoch {best['epoch']}, "
-          f"val {best['val_cost']:.4f}), {gradient_updates} gradient updates, {wall_time:.0f}s -> {run_path}")
-    writer.close()
+    best_policy, best = load_best(run, args)
+    test_cost = evaluate(best_policy, test_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
+    finish_run(run, args, loop, writer, best, test_cost)

@@ -37,11 +37,11 @@ def best_costs(policy: AttentionModel, instance: dict, mode: str, num_starts: in
     if copies > 1:
         instance = dihedral8(instance)
     if mode == "sample":
-        out = policy(instance, "sample", num_traj=num_samples, need_log_likelihood=False)
+        out = policy.sample(instance, num_traj=num_samples, need_log_likelihood=False)
     elif mode.endswith("multistart"):
-        out = policy(instance, "greedy", num_traj=num_starts, multistart=True, need_log_likelihood=False)
+        out = policy.greedy(instance, num_traj=num_starts, multistart=True, need_log_likelihood=False)
     else:
-        out = policy(instance, "greedy", need_log_likelihood=False)
+        out = policy.greedy(instance, need_log_likelihood=False)
     check_tours(env, instance, out.actions)
     cost = tour_cost(env, instance, out.actions).min(dim=1).values  # (copies * B,) best trajectory
     return cost.view(copies, batch).min(dim=0).values  # (B,) best transform

@@ -48,8 +48,8 @@ def sampled_and_updated_log_likelihoods(script: str, run_dir: str, *flags: str) 
                     sampled[key(instance, out.actions, b, m)] = out.log_likelihood[b, m].item()
         return out
 
-    def recording_score(self, instance, cache, actions, multistart=False, temperature=1.0):
-        scored = score(self, instance, cache, actions, multistart, temperature)
+    def recording_score(self, instance, actions, multistart=False, temperature=1.0, cache=None):
+        scored = score(self, instance, actions, multistart, temperature, cache)
         log_likelihood = scored.log_likelihood
         if torch.is_grad_enabled():  # an update pass
             for b in range(actions.shape[0]):

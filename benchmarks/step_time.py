@@ -39,7 +39,7 @@ def main():
         with torch.no_grad():
             actions = policy.decode(instance, cache.detach(), need_log_likelihood=False).actions
         t2 = time.perf_counter()
-        log_likelihood = policy.score(instance, cache, actions).log_likelihood
+        log_likelihood = policy.score(instance, actions, cache=cache).log_likelihood
         t3 = time.perf_counter()
         cost = tour_cost(env, instance, actions)[:, 0]
         loss = ((cost - cost.mean()) * log_likelihood[:, 0]).mean()
@@ -48,7 +48,7 @@ def main():
         optimizer.step()
         t4 = time.perf_counter()
         with torch.no_grad():
-            tour_cost(env, instance, frozen(instance, "greedy", need_log_likelihood=False).actions)
+            tour_cost(env, instance, frozen.greedy(instance, need_log_likelihood=False).actions)
         t5 = time.perf_counter()
         if repeat > 0:  # the first batch warms up the allocator and kernels
             for key, value in zip(parts, [t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t5 - t0]):

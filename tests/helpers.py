@@ -63,3 +63,22 @@ def run_in_process(script, run_dir, *flags):
             signal.signal(s, handler)
     runs = sorted(glob.glob(os.path.join(str(run_dir), "*")))
     return out.getvalue(), (runs[-1] if runs else None)
+
+
+def exit_in_process(script, *flags):
+    """Run the script's __main__ in this process with `flags` (no --run-dir added), expecting it to
+    exit: (exit status, captured stderr)."""
+    import contextlib
+    import io
+    import runpy
+
+    argv, err = sys.argv, io.StringIO()
+    sys.argv = [script, *flags]
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            runpy.run_path(os.path.join(ROOT, script), run_name="__main__")
+    except SystemExit as stop:
+        return stop.code, err.getvalue()
+    finally:
+        sys.argv = argv
+    raise AssertionError(f"{script} {' '.join(flags)} did not exit")

@@ -12,7 +12,7 @@ import common
 from benchmarks import ratio_check
 from common import AttentionModel, generate, make_env, tour_cost
 from grpo import grpo_advantage, grpo_loss, temperature_at
-from helpers import RESULT_KEYS, ROOT, SHARED_TB_KEYS, TINY, read_run, run_in_process, run_script
+from helpers import RESULT_KEYS, ROOT, SHARED_TB_KEYS, TINY, exit_in_process, read_run, run_in_process, run_script
 from p3o import p3o_advantage, p3o_loss
 from pomo import pomo_loss
 from ppo import Critic, ppo_advantage, ppo_loss
@@ -36,6 +36,43 @@ def test_shared_args_blocks_are_identical():
     for script in SCRIPTS[1:]:
         assert shared_args_block(script) == reference, f"{script}'s shared Args block differs from reinforce.py's"
 
+
+
+# What stays in every script on purpose (a reader sees it in the file), word for word: (first line,
+# last line) of each block, found by a piece of each. Whitespace, line breaks and trailing commas
+# are ignored, so the formatter may wrap a block differently at another indentation.
+SHARED_BLOCKS = [
+    ("args.total_gradient_updates =", "planned in total"),
+    ("# TRY NOT TO MODIFY: seeding", "val_set, test_set ="),
+    ("# fp16 needs loss scaling", "autocast = lambda"),
+    ("writer = open_writer(run, args, loop)", "stop_signals = install_stop_handlers()"),
+    ("for batch_idx in range(first_batch", "batch_size = min("),
+    ("scaler.step(optimizer)", "scaler.update()"),
+    ("# LOGGING (the .item() calls", 'writer.add_scalar("charts/instances"'),
+    ('writer.add_scalar("charts/learning_rate"', 'writer.add_scalar("charts/SPS"'),
+    ("# after the .item() syncs above", "loop.epoch, loop.batch = epoch, batch_idx + 1"),
+    ("train_time = time.time() - epoch_start", "torch.cuda.max_memory_allocated"),
+    ('writer.add_scalar("val/cost", val_cost, epoch)', 'writer.add_scalar("val/cost_vs_updates"'),
+    ('writer.add_scalar("charts/wall_time_s"', "loop.best_val_cost, loop.best_epoch = val_cost, epoch"),
+    ("train_cost, loop.epoch_costs =", "loop.epoch, loop.batch = epoch + 1, 0"),
+]
+
+
+def shared_block(script, first, last):
+    with open(os.path.join(ROOT, script)) as f:
+        lines = f.read().splitlines()
+    start = next((i for i, line in enumerate(lines) if first in line), None)
+    assert start is not None, f"{script}: no line with {first!r}"
+    end = next((i for i in range(start, len(lines)) if last in lines[i]), None)
+    assert end is not None, f"{script}: no line with {last!r} after {first!r}"
+    return re.sub(r",([)\]])", r"\1", re.sub(r"\s+", "", "".join(lines[start:end + 1])))
+
+
+@pytest.mark.parametrize("first, last", SHARED_BLOCKS)
+def test_deliberately_duplicated_blocks_are_identical(first, last):
+    reference = shared_block("reinforce.py", first, last)
+    for script in SCRIPTS[1:]:
+        assert shared_block(script, first, last) == reference, f"{script} differs from reinforce.py in {first!r}"
 
 # -- advantages ---------------------------------------------------------------------------------
 
@@ -142,11 +179,11 @@ def test_minibatch_composition_changes_batch_norm_log_likelihoods():
     torch.manual_seed(0)
     policy = AttentionModel(env, embed_dim=32, n_layers=2, n_heads=4).train()
     with torch.no_grad():
-        out = policy(inst, "sample", num_traj=4)
+        out = policy.sample(inst, num_traj=4)
         mb = torch.arange(8)
         sub = {k: v[mb] for k, v in inst.items()}
-        old = policy(sub, actions=out.actions[mb]).log_likelihood
-    new = policy(sub, actions=out.actions[mb]).log_likelihood
+        old = policy.score(sub, out.actions[mb]).log_likelihood
+    new = policy.score(sub, out.actions[mb]).log_likelihood
     assert torch.equal(new, old)  # same composition: the ratio is exactly 1
     assert (out.log_likelihood[mb] - old).abs().max() > 1e-4  # full-batch statistics: it would not be
 
@@ -203,13 +240,13 @@ def loss_before_and_after_one_update(algorithm):
     optimizer = torch.optim.Adam(list(policy.parameters()) + list(critic.parameters()), lr=1e-4)
     num_traj = {"pomo": 4, "grpo": 4, "p3o": 2, "ppo": 1}[algorithm]
     with torch.no_grad():
-        actions = policy(inst, "sample", num_traj, multistart=algorithm == "pomo").actions
-        old = policy(inst, actions=actions, multistart=algorithm == "pomo").log_likelihood
+        actions = policy.sample(inst, num_traj, multistart=algorithm == "pomo").actions
+        old = policy.score(inst, actions, multistart=algorithm == "pomo").log_likelihood
         old_value = critic(inst)
     cost = tour_cost(env, inst, actions)
 
     def loss_now():
-        out = policy(inst, actions=actions, multistart=algorithm == "pomo")
+        out = policy.score(inst, actions, multistart=algorithm == "pomo")
         if algorithm == "pomo":
             return pomo_loss(cost, out.log_likelihood)[0]
         if algorithm == "grpo":
@@ -242,11 +279,11 @@ UPDATES_PER_BATCH = {"reinforce.py": 1, "pomo.py": 1, "grpo.py": 8, "p3o.py": 8,
 
 
 @pytest.mark.parametrize("script", SCRIPTS[1:])
-@pytest.mark.parametrize("env", ["tsp10", "cvrp10"])
+@pytest.mark.parametrize("env", ["tsp10", pytest.param("cvrp10", marks=pytest.mark.slow)])
 def test_smoke_run(tmp_path, script, env):
-    proc, run_path = run_script(script, tmp_path, "--env", env, *TINY)
+    stdout, run_path = run_in_process(script, tmp_path, "--env", env, *TINY)
     planned = 2 * 4 * UPDATES_PER_BATCH[script]  # 2 epochs of 4 batches (64, 64, 64, 8)
-    assert f"{UPDATES_PER_BATCH[script]} gradient update(s)/batch, {planned} planned in total" in proc.stdout
+    assert f"{UPDATES_PER_BATCH[script]} gradient update(s)/batch, {planned} planned in total" in stdout
     result, scalars, best, last = read_run(run_path)
     assert RESULT_KEYS <= set(result) and result["env"] == env and result["algorithm"] == script[:-3]
     assert result["gradient_updates"] == planned == result["args"]["total_gradient_updates"]
@@ -262,6 +299,7 @@ def test_smoke_run(tmp_path, script, env):
         assert "critic" in best
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", SCRIPTS[1:])
 def test_short_training_beats_a_random_policy(tmp_path, script):
     # A random tsp10 tour is about 5.2 long, the optimum about 2.87.
@@ -280,9 +318,9 @@ def test_short_training_beats_a_random_policy(tmp_path, script):
     ("pomo.py", ["--num-starts", "1"], "--num-starts 1 is invalid"),
 ])
 def test_impossible_settings_fail_before_any_work(tmp_path, script, flags, message):
-    proc, run_path = run_script(script, tmp_path, "--env", "tsp10", *flags, check=False)
-    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
-    assert run_path is None  # nothing was written
+    code, stderr = exit_in_process(script, "--run-dir", str(tmp_path), "--env", "tsp10", *flags)
+    assert code == 2 and message in stderr, stderr
+    assert os.listdir(tmp_path) == []  # nothing was written
 
 
 @pytest.mark.parametrize("env", ["tsp10", "cvrp10"])

@@ -48,8 +48,8 @@ def test_inference_modes(name):
     torch.manual_seed(0)
     policy = AttentionModel(env, embed_dim=32, n_layers=2, n_heads=4).eval()
     with torch.no_grad():
-        starts = policy(inst, "greedy", num_traj=env.num_loc, multistart=True).actions
-        single = policy(inst, "greedy").actions
+        starts = policy.greedy(inst, num_traj=env.num_loc, multistart=True).actions
+        single = policy.greedy(inst).actions
     multistart = best_costs(policy, inst, "multistart", env.num_loc, 0)
     assert torch.allclose(multistart, tour_cost(env, inst, starts).min(1).values)
     assert torch.allclose(best_costs(policy, inst, "greedy", 0, 0), tour_cost(env, inst, single)[:, 0])

@@ -178,52 +178,30 @@ def test_scored_log_likelihood_equals_sampled(name, num_traj, multistart, temper
     with torch.no_grad():
         out = policy.decode(inst, cache.detach(), "sample", num_traj, multistart, temperature)
     check_tours(env, inst, out.actions)
-    log_likelihood, entropy = policy.score(inst, cache, out.actions, multistart, temperature)[1:3]
+    log_likelihood, entropy = policy.score(inst, out.actions, multistart, temperature, cache=cache)[1:3]
     assert log_likelihood.shape == (8, num_traj) and log_likelihood.requires_grad
     assert torch.allclose(log_likelihood, out.log_likelihood, atol=1e-4)
     assert torch.allclose(entropy, out.entropy, atol=1e-4)
-    assert torch.equal(policy.score(inst, cache, out.actions, multistart, temperature).decisions, out.decisions)
+    assert torch.equal(policy.score(inst, out.actions, multistart, temperature, cache=cache).decisions, out.decisions)
     assert (out.log_likelihood < 0).all() and (entropy >= -1e-6).all()
-    # forward(actions=...) is the same scorer behind the one-call API
-    again = policy(inst, actions=out.actions, multistart=multistart, temperature=temperature)
+    # without a cache, score runs the encoder itself
+    again = policy.score(inst, out.actions, multistart=multistart, temperature=temperature)
     assert torch.allclose(again.log_likelihood, out.log_likelihood, atol=1e-4)
 
 
-def reference_step_log_probs(policy, inst, first, last, used, at_start, feasible):
-    """Kool et al.'s decoding step written out from the definition, without the cache's shortcuts
-    (pre-projected context rows, pre-scaled and transposed keys): context vector -> projection ->
-    multi-head glimpse -> tanh-clipped single-head logits -> log-softmax. Per query: (B, M[, n])."""
-    nodes = policy.encoder(inst)  # (B, n, D)
-    batch_size, n, dim = nodes.shape
-    heads = policy.n_heads
-    rows = lambda idx: torch.stack([nodes[b, idx[b]] for b in range(batch_size)])  # noqa: E731 (B, M, D)
-    if policy.env.problem == "tsp":
-        context = torch.cat([rows(first), rows(last)], -1)  # (B, M, 2D)
-        context = torch.where(at_start[..., None], policy.placeholder, context)
-    else:
-        context = torch.cat([rows(last), (1 - used)[..., None]], -1)  # (B, M, D + 1)
-    query = policy.project_graph(nodes.mean(1, keepdim=True)) + policy.project_step(context)  # (B, M, D)
-    key, value, logit_key = policy.project_nodes(nodes).chunk(3, -1)  # (B, n, D)
-    split = lambda t: t.view(batch_size, -1, heads, dim // heads).transpose(1, 2)  # noqa: E731 (B, H, *, D/H)
-    compat = split(query) @ split(key).transpose(-1, -2) / math.sqrt(dim // heads)  # (B, H, M, n)
-    attn = compat.masked_fill(~feasible[:, None], float("-inf")).softmax(-1)
-    glimpse = policy.project_out((attn @ split(value)).transpose(1, 2).reshape(batch_size, -1, dim))  # (B, M, D)
-    logits = 10.0 * torch.tanh(glimpse @ logit_key.transpose(1, 2) / math.sqrt(dim))  # (B, M, n)
-    return logits.masked_fill(~feasible, float("-inf")).log_softmax(-1)
-
-
 @pytest.mark.parametrize("name", ["tsp10", "cvrp10"])
-def test_decoding_step_matches_the_textbook_attention_model(name):
+@pytest.mark.parametrize("graph_context", [True, False])
+def test_decoding_step_matches_the_textbook_attention_model(name, graph_context):
     env, inst = batch(name, 6)
-    policy = small_policy(env).eval()
+    policy = small_policy(env, graph_context=graph_context).eval()
     with torch.no_grad():
         # A sampled trajectory's states supply realistic (first, last, used, mask) queries.
-        actions = policy(inst, "sample", num_traj=3, need_log_likelihood=False).actions  # (B, 3, T)
+        actions = policy.sample(inst, num_traj=3, need_log_likelihood=False).actions  # (B, 3, T)
         state = init_state(env, inst, 3)
         for t in range(actions.shape[-1] - 1):
             at_start = torch.full_like(state.done, t == 0)  # (B, 3)
-            expected = reference_step_log_probs(policy, inst, state.first, state.last, state.used, at_start,
-                                                state.feasible)
+            expected = policy.textbook_log_probs(policy.encoder(inst), state.first, state.last, state.used, at_start,
+                                                 state.feasible)
             got = policy.log_probs(policy.encode(inst), state.first, state.last, state.used, at_start,
                                    state.feasible)
             assert torch.equal(got.isinf(), expected.isinf())
@@ -242,9 +220,10 @@ def test_decoding_without_log_likelihood_takes_the_same_actions(name, decode_typ
     policy = small_policy(env)
     with torch.no_grad():
         torch.manual_seed(3)
-        full = policy(inst, decode_type, num_traj, multistart, temperature)
+        full = policy.decode(inst, policy.encode(inst), decode_type, num_traj, multistart, temperature)
         torch.manual_seed(3)
-        lean = policy(inst, decode_type, num_traj, multistart, temperature, need_log_likelihood=False)
+        lean = policy.decode(inst, policy.encode(inst), decode_type, num_traj, multistart, temperature,
+                             need_log_likelihood=False)
     assert torch.equal(lean.actions, full.actions)
     assert lean.log_likelihood is None and lean.entropy is None
     assert full.log_likelihood.shape == (8, num_traj)
@@ -254,9 +233,9 @@ def test_finished_cvrp_trajectories_idle_at_the_depot_with_log_prob_zero():
     env, inst = batch("cvrp10", 16)
     policy = small_policy(env)
     with torch.no_grad():
-        out = policy(inst, "sample", num_traj=4)
+        out = policy.sample(inst, num_traj=4)
     actions = torch.nn.functional.pad(out.actions, (0, 3))  # three extra idle steps
-    log_likelihood, entropy = policy.score(inst, policy.encode(inst), actions)[1:3]
+    log_likelihood, entropy = policy.score(inst, actions, cache=policy.encode(inst))[1:3]
     assert torch.allclose(log_likelihood, out.log_likelihood, atol=1e-4)
     assert (entropy[..., -3:] == 0).all()
 
@@ -266,20 +245,20 @@ def test_multistart_starts_at_distinct_forced_nodes(name, offset):
     env, inst = batch(name, 4)
     policy = small_policy(env)
     with torch.no_grad():
-        out = policy(inst, "greedy", num_traj=env.num_loc, multistart=True)
+        out = policy.greedy(inst, num_traj=env.num_loc, multistart=True)
     assert out.actions.shape[1] == env.num_loc
     assert torch.equal(out.actions[:, :, 0], torch.arange(env.num_loc).expand(4, -1) + offset)
     check_tours(env, inst, out.actions)
     with pytest.raises(ValueError, match="start nodes"):
-        policy(inst, "greedy", num_traj=env.num_loc + 1, multistart=True)
+        policy.greedy(inst, num_traj=env.num_loc + 1, multistart=True)
 
 
 def test_greedy_is_argmax_and_deterministic():
     env, inst = batch("tsp10", 8)
     policy = small_policy(env).eval()
     with torch.no_grad():
-        one, two = policy(inst, "greedy"), policy(inst, "greedy")
-        cold = policy(inst, "sample", num_traj=3, temperature=1e-4)
+        one, two = policy.greedy(inst), policy.greedy(inst)
+        cold = policy.sample(inst, num_traj=3, temperature=1e-4)
     assert torch.equal(one.actions, two.actions)
     # Sampling at a temperature near 0 is the argmax at every step.
     assert torch.equal(cold.actions, one.actions.expand_as(cold.actions))
@@ -300,7 +279,7 @@ def test_evaluate_is_deterministic_restores_mode_and_checks_tours():
     single += 1.0
     best_of_starts = evaluate(policy, data, batch_size=16, num_starts=4)
     with torch.no_grad():
-        starts = policy(data, "greedy", num_traj=4, multistart=True).actions  # (50, 4, T)
+        starts = policy.greedy(data, num_traj=4, multistart=True).actions  # (50, 4, T)
     assert torch.allclose(best_of_starts, tour_cost(env, data, starts).min(1).values)
 
 
@@ -311,8 +290,8 @@ def test_evaluate_refuses_an_invalid_policy_output():
     class Broken(torch.nn.Module):  # a policy that repeats node 0
         env = policy.env
 
-        def forward(self, inst, *args, **kwargs):
-            out = policy(inst, "greedy")
+        def greedy(self, inst, *args, **kwargs):
+            out = policy.greedy(inst)
             return out._replace(actions=torch.zeros_like(out.actions))
 
     broken = Broken()
@@ -347,7 +326,7 @@ def test_mixed_precision_decoding_and_scoring(name):
         assert cache.nodes.dtype == torch.bfloat16 and cache.logit_key.dtype == torch.float32
         with torch.no_grad():
             out = policy.decode(inst, cache.detach(), "sample", 4)
-        log_likelihood, entropy = policy.score(inst, cache, out.actions)[1:3]
+        log_likelihood, entropy = policy.score(inst, out.actions, cache=cache)[1:3]
     check_tours(env, inst, out.actions)
     assert log_likelihood.dtype == torch.float32 and log_likelihood.requires_grad
     assert torch.allclose(log_likelihood, out.log_likelihood, atol=0.05 * env.num_loc)
@@ -376,17 +355,17 @@ def test_entropy_is_averaged_over_real_decisions_only():
     env, inst = batch("tsp5", 3)
     policy = small_policy(env)
     with torch.no_grad():
-        free = policy(inst, "sample", num_traj=2)  # steps with 5, 4, 3, 2 and 1 nodes left
-        forced = policy(inst, "sample", num_traj=5, multistart=True)  # the start is forced
+        free = policy.sample(inst, num_traj=2)  # steps with 5, 4, 3, 2 and 1 nodes left
+        forced = policy.sample(inst, num_traj=5, multistart=True)  # the start is forced
     assert (free.decisions.sum(-1) == 4).all() and not free.decisions[..., -1].any()
     assert (forced.decisions.sum(-1) == 3).all() and not forced.decisions[..., 0].any()
     # CVRP: a finished trajectory idling at the depot makes no decision
     env, inst = batch("cvrp10", 8)
     policy = small_policy(env)
     with torch.no_grad():
-        out = policy(inst, "sample", num_traj=2)
+        out = policy.sample(inst, num_traj=2)
     idle = torch.nn.functional.pad(out.actions, (0, 3))  # three extra depot steps
-    scored = policy.score(inst, policy.encode(inst), idle)
+    scored = policy.score(inst, idle, cache=policy.encode(inst))
     assert not scored.decisions[..., -3:].any()
     assert torch.equal(scored.decisions[..., :-3], out.decisions)
     assert mean_over_decisions(scored.entropy, scored.decisions) > scored.entropy.mean()

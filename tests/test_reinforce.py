@@ -61,7 +61,7 @@ def test_rollout_baseline_warmup_rollout_and_replacement():
     assert baseline(inst, cost, epoch=0).item() == pytest.approx(3.5)  # epoch 0: the batch mean alone
     rollout = baseline(inst, cost, epoch=1)  # afterwards: the frozen policy's greedy cost per instance
     with torch.no_grad():
-        greedy = policy.eval()(inst, "greedy").actions
+        greedy = policy.eval().greedy(inst).actions
     from common import tour_cost
     assert torch.allclose(rollout, tour_cost(env, inst, greedy)[:, 0])
     # An identical policy is not significantly better: the baseline stays.
@@ -76,10 +76,10 @@ def test_rollout_baseline_warmup_rollout_and_replacement():
     assert baseline.eval_costs.mean().item() == pytest.approx(info["candidate_cost"], rel=0.3)
 
 
-@pytest.mark.parametrize("env", ["tsp10", "cvrp10"])
+@pytest.mark.parametrize("env", ["tsp10", pytest.param("cvrp10", marks=pytest.mark.slow)])
 def test_smoke_run_writes_checkpoints_result_and_tensorboard(tmp_path, env):
-    proc, run_path = run_script("reinforce.py", tmp_path, "--env", env, *TINY, "--bl-eval-size", "64")
-    assert "8 planned in total" in proc.stdout and "1 gradient update(s)/batch" in proc.stdout
+    stdout, run_path = run_in_process("reinforce.py", tmp_path, "--env", env, *TINY, "--bl-eval-size", "64")
+    assert "8 planned in total" in stdout and "1 gradient update(s)/batch" in stdout
     result, scalars, best, last = read_run(run_path)
     assert RESULT_KEYS <= set(result) and result["env"] == env and result["algorithm"] == "reinforce"
     assert result["gradient_updates"] == 8 == result["args"]["total_gradient_updates"]
@@ -92,6 +92,7 @@ def test_smoke_run_writes_checkpoints_result_and_tensorboard(tmp_path, env):
     assert scalars["test/cost"][0][1] == pytest.approx(result["test_cost"])
 
 
+@pytest.mark.slow
 def test_short_training_beats_a_random_policy(tmp_path):
     # A random tsp10 tour is about 10 * 0.52 = 5.2 long; the optimum is about 2.87.
     flags = ["--env", "tsp10", "--n-layers", "2", "--embed-dim", "64", "--batch-size", "128", "--train-size", "2560",

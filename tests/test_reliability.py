@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import common
-from helpers import ROOT, TINY, read_run, run_in_process, run_script
+from helpers import ROOT, TINY, exit_in_process, read_run, run_in_process, run_script
 
 SCRIPTS = ["reinforce.py", "pomo.py", "grpo.py", "p3o.py", "ppo.py"]
 # 3 epochs of 10 batches: long enough for a signal sent after epoch 0 to land inside the run.
@@ -48,6 +48,7 @@ def start_and_stop_after_epoch_0(script, run_dir, how):
     return proc.returncode, "".join(lines), runs[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_sigterm_then_resume_equals_an_uninterrupted_run(tmp_path, script):
     _, full = run_in_process(script, tmp_path / "full", *RESUME_FLAGS, *extra(script))
@@ -66,6 +67,7 @@ def test_sigterm_then_resume_equals_an_uninterrupted_run(tmp_path, script):
     assert steps == list(range(16, 16 * 30 + 1, 16))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", ["reinforce.py"])
 def test_sigkill_then_resume_from_the_epoch_checkpoint(tmp_path, script):
     _, full = run_in_process(script, tmp_path / "full", *RESUME_FLAGS, *extra(script))
@@ -76,6 +78,7 @@ def test_sigkill_then_resume_from_the_epoch_checkpoint(tmp_path, script):
     assert costs(cut) == costs(full)
 
 
+@pytest.mark.slow
 def test_sigint_stops_with_a_resume_hint(tmp_path):
     code, output, cut = start_and_stop_after_epoch_0("pomo.py", tmp_path, signal.SIGINT)
     assert code == 128 + signal.SIGINT and "SIGINT received" in output and "--resume" in output
@@ -90,6 +93,7 @@ def test_resume_can_extend_a_finished_run(tmp_path):
     assert [step for step, _ in scalars["val/cost"]] == [0, 1, 2]
 
 
+@pytest.mark.slow
 def test_a_resume_keeps_the_temperature_schedule_of_the_run(tmp_path):
     # Annealing over 0.9 x 2 = 1.8 epochs, fixed at the start: extending the run to 3 epochs must
     # not stretch it to 0.9 x 3 = 2.7 epochs (which would put epoch 2 back at T = 1.26).
@@ -110,6 +114,7 @@ for i in range(1000):
 """
 
 
+@pytest.mark.slow
 def test_a_kill_mid_write_leaves_the_previous_checkpoint_intact(tmp_path):
     path = str(tmp_path / "last.pt")
     for delay in (0.3, 0.55, 0.8):
@@ -299,6 +304,32 @@ CASES = [
 
 
 def check_bad_inputs(tmp_path, cases):
+    """Run each (script, flags, message) in this process (the real process's exit path: the
+    subprocess tests below) and check: exit status 2, the message, one line, no run folder."""
+    for index, (script, flags, message) in enumerate(cases):
+        run_dir = tmp_path / str(index)
+        run_dir.mkdir()
+        env_flags = [] if "--resume" in flags or "--env" in flags else ["--env", "tsp10"]
+        dir_flags = [] if "--run-dir" in flags else ["--run-dir", str(run_dir)]
+        code, stderr = exit_in_process(script, *dir_flags, *env_flags, *flags)
+        where = f"{script} {' '.join(flags)}: {stderr!r}"
+        assert code == 2 and message in stderr, where
+        assert len(stderr.strip().splitlines()) == 1, where  # one line, no traceback
+        assert os.listdir(run_dir) == [], where  # no run folder was made
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_shared_bad_input_in_every_script(tmp_path, script):
+    check_bad_inputs(tmp_path, [(script, flags, message) for flags, message in SHARED_CASES])
+
+
+def test_bad_input_gets_one_line_and_status_2(tmp_path, finished_runs):
+    cases = [(script, [finished_runs[f[len("RESUME:"):]] if f.startswith("RESUME:") else f for f in flags], message)
+             for script, flags, message in CASES if not ("cuda" in flags and torch.cuda.is_available())]
+    check_bad_inputs(tmp_path, cases)
+
+
+def check_bad_inputs_in_subprocesses(tmp_path, cases):
     """Run each (script, flags, message) as its own subprocess, a few at a time (each one mostly
     imports torch), and check: exit status 2, the message, one line, no run folder."""
     def run(index, script, flags, message):
@@ -319,15 +350,12 @@ def check_bad_inputs(tmp_path, cases):
         assert left == [], where  # no run folder was made
 
 
-@pytest.mark.parametrize("script", SCRIPTS)
-def test_shared_bad_input_in_every_script(tmp_path, script):
-    check_bad_inputs(tmp_path, [(script, flags, message) for flags, message in SHARED_CASES])
-
-
-def test_bad_input_gets_one_line_and_status_2(tmp_path, finished_runs):
-    cases = [(script, [finished_runs[f[len("RESUME:"):]] if f.startswith("RESUME:") else f for f in flags], message)
-             for script, flags, message in CASES if not ("cuda" in flags and torch.cuda.is_available())]
-    check_bad_inputs(tmp_path, cases)
+@pytest.mark.slow
+def test_bad_input_in_real_processes(tmp_path, finished_runs):
+    cases = [(script, flags, message) for script in SCRIPTS for flags, message in SHARED_CASES]
+    cases += [(script, [finished_runs[f[len("RESUME:"):]] if f.startswith("RESUME:") else f for f in flags], message)
+              for script, flags, message in CASES if not ("cuda" in flags and torch.cuda.is_available())]
+    check_bad_inputs_in_subprocesses(tmp_path, cases)
 
 
 def test_a_truncated_checkpoint_is_refused_clearly(tmp_path, finished_runs):
