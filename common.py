@@ -78,6 +78,7 @@ def make_env(name: str) -> Env:
 
 def generate(env: Env, batch_size: int, device, generator: torch.Generator) -> dict:
     """Fresh uniform training instances, drawn on `device` from `generator` (same device)."""
+
     def rand(*shape):
         return torch.rand(shape, device=device, generator=generator)
 
@@ -142,6 +143,7 @@ def instances_to(instance: dict, device) -> dict:
 # ---------------------------------------------------------------------------------------------
 # 2. Dynamics, cost, validity
 # ---------------------------------------------------------------------------------------------
+
 
 class State(NamedTuple):
     step: int
@@ -218,8 +220,10 @@ def check_tours(env: Env, instance: dict, actions: torch.Tensor) -> None:
     batch, num_traj, steps = actions.shape
     nodes = instance["locs"].shape[1]
     if actions.min() < 0 or actions.max() >= nodes:
-        raise ValueError(f"{env.name}: actions must be node indices in 0..{nodes - 1}, "
-                         f"got values from {int(actions.min())} to {int(actions.max())}")
+        raise ValueError(
+            f"{env.name}: actions must be node indices in 0..{nodes - 1}, "
+            f"got values from {int(actions.min())} to {int(actions.max())}"
+        )
     counts = torch.zeros(batch, num_traj, nodes, dtype=torch.long, device=actions.device)
     counts.scatter_add_(-1, actions, torch.ones_like(actions))  # (B, M, nodes) visits per node
     customers = counts if env.problem == "tsp" else counts[..., 1:]
@@ -230,9 +234,11 @@ def check_tours(env: Env, instance: dict, actions: torch.Tensor) -> None:
         offset = int(env.problem == "cvrp")
         missed = (row == 0).nonzero().flatten()[:5] + offset
         repeated = (row > 1).nonzero().flatten()[:5] + offset
-        raise ValueError(f"{env.name}: invalid solution (instance {b}, trajectory {m}): every "
-                         f"{'node' if offset == 0 else 'customer'} must be visited exactly once; "
-                         f"missed {missed.tolist()}, visited more than once {repeated.tolist()}")
+        raise ValueError(
+            f"{env.name}: invalid solution (instance {b}, trajectory {m}): every "
+            f"{'node' if offset == 0 else 'customer'} must be visited exactly once; "
+            f"missed {missed.tolist()}, visited more than once {repeated.tolist()}"
+        )
     if env.problem == "cvrp":
         delivered = instance["demand"][:, None].expand(-1, num_traj, -1).gather(-1, actions).cumsum(-1)
         t = torch.arange(steps, device=actions.device).expand_as(actions)
@@ -242,14 +248,17 @@ def check_tours(env: Env, instance: dict, actions: torch.Tensor) -> None:
         over = load.amax(-1) > 1.0 + CAPACITY_EPS  # (B, M)
         if over.any():
             b, m = [int(i) for i in over.nonzero()[0]]
-            raise ValueError(f"{env.name}: invalid solution (instance {b}, trajectory {m}): a route "
-                             f"delivers {float(load[b, m].max()) * env.capacity:g} units, "
-                             f"more than the capacity {env.capacity:g}")
+            raise ValueError(
+                f"{env.name}: invalid solution (instance {b}, trajectory {m}): a route "
+                f"delivers {float(load[b, m].max()) * env.capacity:g} units, "
+                f"more than the capacity {env.capacity:g}"
+            )
 
 
 # ---------------------------------------------------------------------------------------------
 # 3. The Attention Model
 # ---------------------------------------------------------------------------------------------
+
 
 class Normalization(nn.Module):
     """Batch norm over all nodes of the batch (Kool's default) or instance norm over each instance."""
@@ -293,6 +302,7 @@ class EncoderLayer(nn.Module):
 class Cache(NamedTuple):
     """Per-instance decoder tensors, computed once from the node embeddings. The keys are stored
     pre-scaled, the glimpse keys transposed, so a decoding step needs no copy of them."""
+
     nodes: torch.Tensor  # (B, n, D) node embeddings
     graph: Optional[torch.Tensor]  # (B, 1, D) projected graph embedding (fixed context); None without one
     first_context: Optional[torch.Tensor]  # (B, n, D) TSP: each node's share of the step query as first node
@@ -333,11 +343,31 @@ def masked_entropy(logp: torch.Tensor, feasible: torch.Tensor) -> torch.Tensor:
     return -(logp.exp() * logp.masked_fill(~feasible, 0.0)).sum(-1)
 
 
+def pick_rows(table: torch.Tensor, idx: torch.Tensor, row_offset: torch.Tensor) -> torch.Tensor:
+    """Rows idx (B, M) of a per-instance table (B, n, D) -> (B, M, D); row_offset (B, 1) = b * n.
+    Speed: one flat index_select is much faster on a CPU than gather with an expanded index."""
+    batch, n, dim = table.shape
+    flat_idx = (idx + row_offset).view(-1)  # (B*M,)
+    return table.reshape(batch * n, dim).index_select(0, flat_idx).view(*idx.shape, dim)
+
+
+def glimpse_attention(query, cache: "Cache", attn_mask, fused: bool) -> torch.Tensor:
+    """Multi-head attention of the step queries (B, H, M, D/H) over the feasible nodes (attn_mask
+    (B, 1, M, n): 0 or -inf) -> (B, H, M, D/H); the cached keys are pre-scaled. Speed: the step loop
+    (a few queries per head) runs two matmuls against the pre-transposed keys, which beat the fused
+    kernel there; scoring (fused, M*T queries) takes the fused kernel, which does not store the
+    (B, H, M*T, n) attention weights for the backward pass (README: performance)."""
+    if fused:
+        key = cache.glimpse_key.transpose(2, 3).contiguous()  # (B, H, n, D/H), the layout the kernel needs
+        return F.scaled_dot_product_attention(query, key, cache.glimpse_val, attn_mask=attn_mask, scale=1.0)
+    compat = torch.matmul(query, cache.glimpse_key) + attn_mask  # (B, H, M, n)
+    return torch.matmul(torch.softmax(compat, dim=-1).to(query.dtype), cache.glimpse_val)  # (B, H, M, D/H)
+
+
 class Encoder(nn.Module):
     """Problem-specific initial embeddings, then n_layers of MHA + FF: instance -> (B, nodes, D)."""
 
-    def __init__(self, env: Env, embed_dim: int = 128, n_layers: int = 6, n_heads: int = 8,
-                 ff_hidden: int = 512, normalization: str = "batch"):
+    def __init__(self, env: Env, embed_dim=128, n_layers=6, n_heads=8, ff_hidden=512, normalization="batch"):
         super().__init__()
         if embed_dim % n_heads != 0:
             raise ValueError(f"embed_dim {embed_dim} must be divisible by n_heads {n_heads}")
@@ -348,7 +378,8 @@ class Encoder(nn.Module):
             self.depot_embed = nn.Linear(2, embed_dim)
             self.init_embed = nn.Linear(3, embed_dim)  # x, y, demand / capacity
         self.layers = nn.ModuleList(
-            [EncoderLayer(embed_dim, n_heads, ff_hidden, normalization) for _ in range(n_layers)])
+            [EncoderLayer(embed_dim, n_heads, ff_hidden, normalization) for _ in range(n_layers)]
+        )
 
     def forward(self, instance: dict) -> torch.Tensor:
         locs = instance["locs"]
@@ -365,9 +396,17 @@ class Encoder(nn.Module):
 class AttentionModel(nn.Module):
     """Kool et al.'s AM: the encoder, then a glimpse decoder with tanh clipping."""
 
-    def __init__(self, env: Env, embed_dim: int = 128, n_layers: int = 6, n_heads: int = 8,
-                 ff_hidden: int = 512, normalization: str = "batch", tanh_clipping: float = 10.0,
-                 graph_context: bool = True):
+    def __init__(
+        self,
+        env: Env,
+        embed_dim=128,
+        n_layers=6,
+        n_heads=8,
+        ff_hidden=512,
+        normalization="batch",
+        tanh_clipping=10.0,
+        graph_context=True,
+    ):
         super().__init__()
         # graph_context=False leaves the graph embedding out of the step query (RL4CO's POMO).
         self.env, self.n_heads, self.tanh_clipping, self.graph_context = env, n_heads, tanh_clipping, graph_context
@@ -399,11 +438,16 @@ class AttentionModel(nn.Module):
             first_context, last_context = None, F.linear(x, weight[:, :dim])  # (B, n, D)
         head_dim = dim // self.n_heads
         # Contiguous, so that each step's matmul needs no copy of the keys.
-        return Cache(x, graph, first_context, last_context,
-                     (split_heads(glimpse_key).transpose(2, 3) / math.sqrt(head_dim)).contiguous(),  # (B, H, D/H, n)
-                     split_heads(glimpse_val).contiguous(),  # (B, H, n, D/H)
-                     logit_key.float() / math.sqrt(dim),  # (B, n, D) float32, see logits()
-                     torch.arange(0, batch * n, n, device=x.device)[:, None])  # (B, 1)
+        return Cache(
+            x,
+            graph,
+            first_context,
+            last_context,
+            (split_heads(glimpse_key).transpose(2, 3) / math.sqrt(head_dim)).contiguous(),  # (B, H, D/H, n)
+            split_heads(glimpse_val).contiguous(),  # (B, H, n, D/H)
+            logit_key.float() / math.sqrt(dim),  # (B, n, D) float32, see logits()
+            torch.arange(0, batch * n, n, device=x.device)[:, None],
+        )  # (B, 1)
 
     # -- one decoding step for any number M of queries per instance ----------------------------
     def logits(self, cache: Cache, first, last, used, at_start, feasible, fused: bool = False):
@@ -412,12 +456,7 @@ class AttentionModel(nn.Module):
         the first step), feasible (B, M, n). M may be G trajectories (step loop) or G*T steps
         (scoring, fused=True: the fused attention kernel)."""
         batch, n, dim = cache.nodes.shape
-
-        def pick(table, idx):  # rows idx (B, M) of table (B, n, D) -> (B, M, D)
-            # Speed: a flat index_select is much faster than gather with an expanded index on a CPU.
-            flat_idx = (idx + cache.row_offset).view(-1)  # (B*M,)
-            return table.reshape(batch * n, dim).index_select(0, flat_idx).view(*idx.shape, dim)
-
+        pick = lambda table, idx: pick_rows(table, idx, cache.row_offset)  # noqa: E731 (B, M, D)
         if self.env.problem == "tsp":
             step = pick(cache.first_context, first) + pick(cache.last_context, last)  # (B, M, D)
             if at_start is not None:  # (first, last) do not exist yet: the learned placeholder
@@ -430,18 +469,7 @@ class AttentionModel(nn.Module):
         query = query.view(batch, num_q, self.n_heads, -1).transpose(1, 2)  # (B, H, M, D/H)
         # The one place the feasibility mask becomes -inf, shared by the glimpse and the logits.
         mask = torch.where(feasible, 0.0, float("-inf"))  # (B, M, n) float32
-        # Glimpse: multi-head attention of the query over the feasible nodes only. Speed: the step
-        # loop (a few queries per head) runs two matmuls against the pre-transposed keys, which beat
-        # the fused kernel there; scoring (M*T queries) takes the fused kernel, which does not store
-        # the (B, H, M*T, n) attention weights for the backward pass (README: performance).
-        attn_mask = mask[:, None].to(query.dtype)  # (B, 1, M, n)
-        if fused:
-            key = cache.glimpse_key.transpose(2, 3).contiguous()  # (B, H, n, D/H), the layout the kernel needs
-            glimpse = F.scaled_dot_product_attention(query, key, cache.glimpse_val, attn_mask=attn_mask,
-                                                     scale=1.0)  # (B, H, M, D/H), keys pre-scaled
-        else:
-            compat = torch.matmul(query, cache.glimpse_key) + attn_mask  # (B, H, M, n)
-            glimpse = torch.matmul(torch.softmax(compat, dim=-1).to(query.dtype), cache.glimpse_val)  # (B, H, M, D/H)
+        glimpse = glimpse_attention(query, cache, mask[:, None].to(query.dtype), fused)  # (B, H, M, D/H)
         glimpse = self.project_out(glimpse.transpose(1, 2).reshape(batch, num_q, dim))  # (B, M, D)
         # Single-head logits in float32 even under autocast (which would run a matmul in fp16):
         # tanh clipping and log-softmax are where fp16 loses the small probability differences
@@ -450,8 +478,7 @@ class AttentionModel(nn.Module):
             logits = torch.matmul(glimpse.float(), cache.logit_key.transpose(1, 2))  # (B, M, n)
         return self.tanh_clipping * torch.tanh(logits) + mask
 
-    def log_probs(self, cache: Cache, first, last, used, at_start, feasible, temperature: float = 1.0,
-                  fused: bool = False):
+    def log_probs(self, cache: Cache, first, last, used, at_start, feasible, temperature=1.0, fused=False):
         """Log-probs over nodes at `temperature`, float32 (B, M, n); arguments as in `logits`."""
         logits = self.logits(cache, first, last, used, at_start, feasible, fused)
         return torch.log_softmax(logits / temperature if temperature != 1.0 else logits, dim=-1)
@@ -480,22 +507,28 @@ class AttentionModel(nn.Module):
         return logits.masked_fill(~feasible, float("-inf")).log_softmax(-1)
 
     # -- the policy API: sample, greedy, score -----------------------------------------------------
-    def sample(self, instance: dict, num_traj: int = 1, multistart: bool = False, temperature: float = 1.0,
-               cache: Optional[Cache] = None, need_log_likelihood: bool = True) -> Decoded:
+    def sample(self, instance, num_traj=1, multistart=False, temperature=1.0, cache=None, need_log_likelihood=True):
         """M = num_traj solutions per instance drawn from the policy at `temperature` (`decode`).
         cache: from `encode`, to share one encoder pass with `score`; None encodes here."""
         cache = self.encode(instance) if cache is None else cache
         return self.decode(instance, cache, "sample", num_traj, multistart, temperature, need_log_likelihood)
 
-    def greedy(self, instance: dict, num_traj: int = 1, multistart: bool = False, cache: Optional[Cache] = None,
-               need_log_likelihood: bool = False) -> Decoded:
+    def greedy(self, instance, num_traj=1, multistart=False, cache=None, need_log_likelihood=False) -> Decoded:
         """M = num_traj argmax solutions per instance (`decode`); multistart: one per forced start."""
         cache = self.encode(instance) if cache is None else cache
         return self.decode(instance, cache, "greedy", num_traj, multistart, 1.0, need_log_likelihood)
 
     # -- step-by-step decoding -------------------------------------------------------------------
-    def decode(self, instance: dict, cache: Cache, decode_type: str = "sample", num_traj: int = 1,
-               multistart: bool = False, temperature: float = 1.0, need_log_likelihood: bool = True) -> Decoded:
+    def decode(
+        self,
+        instance,
+        cache,
+        decode_type="sample",
+        num_traj=1,
+        multistart=False,
+        temperature=1.0,
+        need_log_likelihood=True,
+    ) -> Decoded:
         """Build M = num_traj solutions per instance with the step loop.
 
         decode_type "sample" draws from the policy at `temperature`, "greedy" takes the argmax.
@@ -554,8 +587,7 @@ class AttentionModel(nn.Module):
         return Decoded(torch.stack(actions, -1), log_likelihood, torch.stack(entropy, -1), torch.stack(decisions, -1))
 
     # -- parallel scoring of given actions ------------------------------------------------------
-    def score(self, instance: dict, actions: torch.Tensor, multistart: bool = False, temperature: float = 1.0,
-              cache: Optional[Cache] = None) -> Decoded:
+    def score(self, instance: dict, actions: torch.Tensor, multistart=False, temperature=1.0, cache=None) -> Decoded:
         """Log-likelihood (B, M), per-step entropy and decisions (B, M, T) of given actions (B, M, T).
 
         Every step's context and mask follow from the actions, so the dynamics are replayed
@@ -573,8 +605,9 @@ class AttentionModel(nn.Module):
         at_start = torch.zeros_like(first, dtype=torch.bool)
         at_start[:, :, 0] = True
         flat = lambda x: x.reshape(batch, num_traj * steps, *x.shape[3:])  # noqa: E731 (B, M*T[, n])
-        logp = self.log_probs(cache, flat(first), flat(last), flat(used), flat(at_start), flat(feasible),
-                              temperature, fused=True).view(batch, num_traj, steps, -1)  # (B, M, T, n)
+        logp = self.log_probs(
+            cache, flat(first), flat(last), flat(used), flat(at_start), flat(feasible), temperature, fused=True
+        ).view(batch, num_traj, steps, -1)  # (B, M, T, n)
         log_p_actions = logp.gather(-1, actions[..., None]).squeeze(-1)  # (B, M, T)
         entropy = masked_entropy(logp, feasible)  # (B, M, T)
         decisions = feasible.sum(-1) > 1  # (B, M, T)
@@ -587,6 +620,7 @@ class AttentionModel(nn.Module):
 # ---------------------------------------------------------------------------------------------
 # 4. Greedy evaluation
 # ---------------------------------------------------------------------------------------------
+
 
 def dihedral8(instance: dict) -> dict:
     """The 8 symmetries of the unit square applied to every instance: (8 * B, ...), transform-major.
@@ -601,8 +635,7 @@ def dihedral8(instance: dict) -> dict:
     return out
 
 
-def evaluate(policy: AttentionModel, instances: dict, batch_size: int = 1024, device=None,
-             num_starts: int = 0, amp_dtype: Optional[torch.dtype] = None, augment: bool = False) -> torch.Tensor:
+def evaluate(policy, instances: dict, batch_size=1024, device=None, num_starts=0, amp_dtype=None, augment=False):
     """Greedy cost per instance (CPU tensor, float32), checking every solution with `check_tours`.
 
     num_starts > 0: multi-start greedy (POMO), the best of that many forced starts per instance.
@@ -614,7 +647,7 @@ def evaluate(policy: AttentionModel, instances: dict, batch_size: int = 1024, de
     policy.eval()
     env, costs = policy.env, []
     try:
-        # inference_mode: like no_grad, minus autograd's version and view bookkeeping (a few % here)
+        # inference_mode: like no_grad, minus autograd's version and view bookkeeping (faster)
         with torch.inference_mode():
             for begin in range(0, instances["locs"].shape[0], batch_size):
                 batch = instances_to(index_instances(instances, slice(begin, begin + batch_size)), device)
@@ -636,6 +669,7 @@ def evaluate(policy: AttentionModel, instances: dict, batch_size: int = 1024, de
 # 5. Run machinery shared by the five scripts
 # ---------------------------------------------------------------------------------------------
 
+
 def fail(message: str):
     """Bad input: one line on stderr, exit status 2, before any work."""
     print(f"error: {message}", file=sys.stderr)
@@ -649,6 +683,42 @@ def check_args(args, names, ok, expected: str) -> None:
             fail(f"--{name.replace('_', '-')} {getattr(args, name)} is invalid: expected {expected}")
 
 
+def resolve_device(device: str, dtype: str):
+    """('auto' | 'cpu' | 'cuda[:i]', 'auto' | 'fp32' | 'fp16' | 'bf16') -> (torch.device, autocast dtype
+    or None for plain float32). 'auto' means CUDA with fp16 autocast where CUDA exists, else CPU fp32."""
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        device = torch.device(device)
+    except RuntimeError:
+        raise ValueError(f"unknown device {device!r}: expected auto, cpu, cuda or cuda:<index>") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"unsupported device {str(device)!r}: expected auto, cpu, cuda or cuda:<index>")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {device} was asked for but CUDA is not available here: use --device cpu")
+    if dtype == "auto":
+        dtype = "fp16" if device.type == "cuda" else "fp32"
+    amp = {"fp32": None, "fp16": torch.float16, "bf16": torch.bfloat16}
+    if dtype not in amp:
+        raise ValueError(f"unknown dtype {dtype!r}: expected auto, fp32, fp16 or bf16")
+    # The tests run the CUDA default (fp16 autocast with a GradScaler) on the CPU through this switch.
+    if device.type == "cpu" and dtype != "fp32" and os.environ.get("CPU_AUTOCAST_FOR_TESTS") != "1":
+        raise ValueError(f"--dtype {dtype} needs CUDA; on the CPU use --dtype fp32")
+    return device, amp[dtype]
+
+
+def check_writable_dir(path: str) -> None:
+    """Create `path` if needed and prove it takes a file; ValueError naming it otherwise."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe = os.path.join(path, f".write_test_{os.getpid()}")
+        with open(probe, "w"):
+            pass
+        os.remove(probe)
+    except OSError as error:
+        raise ValueError(f"run folder {path!r} is not writable ({error.strerror}): choose another --run-dir") from None
+
+
 class Run(NamedTuple):
     script: str  # "grpo.py"
     path: str  # runs/<env>__<exp_name>__<seed>__<unix time>, or the --resume folder
@@ -660,6 +730,8 @@ class Run(NamedTuple):
 
 # What a resumed run keeps (with a script's own `keep`): its data, batch position and model shape.
 RESUME_KEEPS = ("env", "train_size", "batch_size", "n_layers", "n_heads", "embed_dim", "normalization")
+POSITIVE_INT_ARGS = "epochs train_size batch_size val_size test_size eval_batch_size n_layers n_heads embed_dim".split()
+POSITIVE_INT_ARGS += ["max_consecutive_skips"]
 
 
 def parse_args(Args, script_file: str, keep: tuple = ()):
@@ -678,12 +750,16 @@ def parse_args(Args, script_file: str, keep: tuple = ()):
         except Exception as error:  # missing, truncated or foreign file: say which
             fail(f"--resume {args.resume}: cannot read {last} ({type(error).__name__}: {error})")
         if resumed.get("script") != script:
-            fail(f"--resume {args.resume} is a run of {resumed.get('script')}, not {script}: resume it with that script")
+            fail(
+                f"--resume {args.resume} is a run of {resumed.get('script')}, not {script}: resume it with that script"
+            )
         args = tyro.cli(Args, default=Args(**{**saved, "resume": args.resume}))
         for name in RESUME_KEEPS + tuple(keep):
             if getattr(args, name) != saved[name]:
-                fail(f"--{name.replace('_', '-')} {getattr(args, name)} does not match the run in --resume "
-                     f"{args.resume}, which has {saved[name]}: a resumed run keeps its env, epoch and model size")
+                fail(
+                    f"--{name.replace('_', '-')} {getattr(args, name)} does not match the run in --resume "
+                    f"{args.resume}, which has {saved[name]}: a resumed run keeps its env, epoch and model size"
+                )
     try:
         env = make_env(args.env)
         device, amp_dtype = resolve_device(args.device, args.dtype)
@@ -691,16 +767,16 @@ def parse_args(Args, script_file: str, keep: tuple = ()):
     except ValueError as error:
         fail(str(error))
     args.eval_batch_size = args.eval_batch_size or (1024 if device.type == "cuda" else 128)
-    check_args(args, ("epochs", "train_size", "batch_size", "val_size", "test_size", "eval_batch_size", "n_layers",
-                      "n_heads", "embed_dim", "max_consecutive_skips"), lambda v: v >= 1, "an integer >= 1")
+    check_args(args, POSITIVE_INT_ARGS, lambda v: v >= 1, "an integer >= 1")
     for name in ("val_size", "test_size"):
         if getattr(args, name) > 10_000:
             fail(f"--{name.replace('_', '-')} {getattr(args, name)} is too large: the fixed sets have 10000 instances")
     if args.embed_dim % args.n_heads:
         fail(f"--embed-dim {args.embed_dim} is invalid with --n-heads {args.n_heads}: expected a multiple of it")
     if not args.lr >= 0 or not args.max_grad_norm > 0:
-        fail(f"--lr {args.lr} / --max-grad-norm {args.max_grad_norm} are invalid: expected lr >= 0 and "
-             "max-grad-norm > 0")
+        fail(
+            f"--lr {args.lr} / --max-grad-norm {args.max_grad_norm} are invalid: expected lr >= 0 and max-grad-norm > 0"
+        )
     path = args.resume or os.path.join(args.run_dir, f"{env.name}__{args.exp_name}__{args.seed}__{int(time.time())}")
     return args, Run(script, path, env, device, amp_dtype, resumed)
 
@@ -711,9 +787,11 @@ def minibatch_count(args) -> int:
     fraction, last_batch = args.minibatch_fraction, args.train_size % args.batch_size
     k = round(1 / fraction) if 0 < fraction <= 1 else 0
     if not 0 < fraction <= 1 or abs(k * fraction - 1) > 1e-9 or args.batch_size % k or 0 < last_batch < k:
-        fail(f"--minibatch-fraction {fraction} is invalid with --batch-size {args.batch_size}: "
-             "expected 1/k for an integer k that divides the batch size (e.g. 1, 0.5, 0.25)"
-             + (f", and a last batch (here {last_batch}) of at least k instances" if last_batch else ""))
+        fail(
+            f"--minibatch-fraction {fraction} is invalid with --batch-size {args.batch_size}: "
+            "expected 1/k for an integer k that divides the batch size (e.g. 1, 0.5, 0.25)"
+            + (f", and a last batch (here {last_batch}) of at least k instances" if last_batch else "")
+        )
     return k
 
 
@@ -747,6 +825,28 @@ class LoopState:
         return {**asdict(self), "wall_time_s": self.wall_time()}
 
 
+def rng_state(generator: torch.Generator) -> dict:
+    """Every random state a run draws from, as tensors and plain values (loadable with weights_only)."""
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    return {
+        "python": random.getstate(),
+        "numpy": (kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, gauss),
+        "torch": torch.get_rng_state(),
+        "generator": generator.get_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+    }
+
+
+def set_rng_state(state: dict, generator: torch.Generator) -> None:
+    random.setstate(state["python"])
+    kind, keys, pos, has_gauss, gauss = state["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
+    torch.set_rng_state(state["torch"])
+    generator.set_state(state["generator"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
 def restore(run: Run, generator: torch.Generator, optimizer, scaler, **modules) -> LoopState:
     """A new run: a fresh LoopState. A resumed one: each module (model=policy, critic=...) from its
     key in last.pt, the optimizer, the scaler, every random state and the loop state."""
@@ -778,8 +878,10 @@ def install_stop_handlers() -> list:
         if received:
             raise KeyboardInterrupt
         received.append(signum)
-        print(f"{signal.Signals(signum).name} received: stopping after this batch (send again to stop at once)",
-              flush=True)
+        print(
+            f"{signal.Signals(signum).name} received: stopping after this batch (send again to stop at once)",
+            flush=True,
+        )
 
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
@@ -807,6 +909,21 @@ def backward_and_clip(loss, parameters, optimizer, scaler, max_grad_norm: float,
     return grad_norm
 
 
+# fp16: the GradScaler halves its scale (from 2**16) at each overflow; below 1 it has given up.
+MIN_LOSS_SCALE = 1.0
+
+
+def check_loss_scale(scaler, scaler_skips: int, where: str) -> None:
+    """After an fp16 overflow skip: stop the run (exit 1, one message) once the loss scale has fallen
+    below MIN_LOSS_SCALE, where the gradients are not finite at any scale."""
+    if scaler.get_scale() < MIN_LOSS_SCALE:
+        sys.exit(
+            f"error: the fp16 loss scale fell below {MIN_LOSS_SCALE:g} after {scaler_skips} overflow skips "
+            f"({where}): the gradients are not finite at any scale; stopping. last.pt and best.pt hold the "
+            "last good epoch. Try --dtype bf16 or fp32, or a lower --lr."
+        )
+
+
 def update_is_finite(loss, grad_norm, scaler, loop: LoopState, max_in_a_row: int, epoch: int, batch: int) -> bool:
     """True when the loss and the gradient are finite: the caller steps. Otherwise the update is
     skipped instead of poisoning the weights, and counted. Under fp16 a finite loss with non-finite
@@ -821,89 +938,12 @@ def update_is_finite(loss, grad_norm, scaler, loop: LoopState, max_in_a_row: int
         return False
     loop.skipped_updates, loop.skips_in_a_row = loop.skipped_updates + 1, loop.skips_in_a_row + 1
     if loop.skips_in_a_row >= max_in_a_row:
-        sys.exit(f"error: {loop.skips_in_a_row} updates in a row had a non-finite loss or gradient (epoch {epoch}, "
-                 f"batch {batch}); stopping. They did not change the weights; last.pt and best.pt hold the last "
-                 "good epoch. Try a lower --lr or --dtype fp32.")
+        sys.exit(
+            f"error: {loop.skips_in_a_row} updates in a row had a non-finite loss or gradient (epoch {epoch}, "
+            f"batch {batch}); stopping. They did not change the weights; last.pt and best.pt hold the last "
+            "good epoch. Try a lower --lr or --dtype fp32."
+        )
     return False
-
-
-def save_last(run: Run, args, loop: LoopState, generator, optimizer, scaler, **state_dicts) -> None:
-    """last.pt: everything a resumed run needs to continue where this one stands (state_dicts:
-    model=..., and a script's own parts), written atomically."""
-    save_atomic({**state_dicts, "args": asdict(args), "script": run.script, "epoch": loop.epoch - (loop.batch == 0),
-                 "gradient_updates": loop.gradient_updates, "optimizer": optimizer.state_dict(),
-                 "scaler": scaler.state_dict(), "loop": loop.state_dict(), "rng": rng_state(generator)},
-                os.path.join(run.path, "last.pt"))
-
-
-def save_best(run: Run, args, loop: LoopState, **state_dicts) -> None:
-    """best.pt: the weights (state_dicts) at the best validation cost so far, written atomically."""
-    save_atomic({**state_dicts, "args": asdict(args), "script": run.script, "epoch": loop.best_epoch,
-                 "gradient_updates": loop.gradient_updates, "val_cost": loop.best_val_cost},
-                os.path.join(run.path, "best.pt"))
-
-
-def load_best(run: Run, args, **kwargs):
-    """(the policy of best.pt, read back from disk, on the run's device; the checkpoint dict)."""
-    best = torch.load(os.path.join(run.path, "best.pt"), map_location=run.device, weights_only=True)
-    policy = build_policy(run.env, args, **kwargs)
-    policy.load_state_dict(best["model"])
-    return policy.to(run.device), best
-
-
-def finish_run(run: Run, args, loop: LoopState, writer: SummaryWriter, best: dict, test_cost: float, **more) -> None:
-    """Log test/cost, write result.json (more: a script's extra test results), print the summary."""
-    writer.add_scalar("test/cost", test_cost, best["epoch"])
-    wall_time = loop.wall_time()
-    result = {"env": run.env.name, "algorithm": args.exp_name, "seed": args.seed, "best_epoch": best["epoch"],
-              "best_val_cost": best["val_cost"], "test_cost": test_cost, **more,
-              "gradient_updates": loop.gradient_updates, "skipped_updates": loop.skipped_updates,
-              "scaler_skips": loop.scaler_skips, "instances": loop.instances, "wall_time_s": wall_time,
-              "args": asdict(args)}
-    with open(os.path.join(run.path, "result.json"), "w") as f:
-        json.dump(result, f, indent=2)
-    extra = "".join(f"{key} {value:.4f}, " for key, value in more.items())
-    print(f"{run.env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} ({extra}best epoch "
-          f"{best['epoch']}, val {best['val_cost']:.4f}), {loop.gradient_updates} gradient updates, "
-          f"{wall_time:.0f}s -> {run.path}")
-    writer.close()
-
-
-def resolve_device(device: str, dtype: str):
-    """('auto' | 'cpu' | 'cuda[:i]', 'auto' | 'fp32' | 'fp16' | 'bf16') -> (torch.device, autocast dtype
-    or None for plain float32). 'auto' means CUDA with fp16 autocast where CUDA exists, else CPU fp32."""
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    try:
-        device = torch.device(device)
-    except RuntimeError:
-        raise ValueError(f"unknown device {device!r}: expected auto, cpu, cuda or cuda:<index>") from None
-    if device.type not in ("cpu", "cuda"):
-        raise ValueError(f"unsupported device {str(device)!r}: expected auto, cpu, cuda or cuda:<index>")
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device {device} was asked for but CUDA is not available here: use --device cpu")
-    if dtype == "auto":
-        dtype = "fp16" if device.type == "cuda" else "fp32"
-    amp = {"fp32": None, "fp16": torch.float16, "bf16": torch.bfloat16}
-    if dtype not in amp:
-        raise ValueError(f"unknown dtype {dtype!r}: expected auto, fp32, fp16 or bf16")
-    # The tests run the CUDA default (fp16 autocast with a GradScaler) on the CPU through this switch.
-    if device.type == "cpu" and dtype != "fp32" and os.environ.get("CPU_AUTOCAST_FOR_TESTS") != "1":
-        raise ValueError(f"--dtype {dtype} needs CUDA; on the CPU use --dtype fp32")
-    return device, amp[dtype]
-
-
-# fp16: the GradScaler halves its scale (from 2**16) at each overflow; below 1 it has given up.
-MIN_LOSS_SCALE = 1.0
-
-
-def check_loss_scale(scaler, scaler_skips: int, where: str) -> None:
-    """After an fp16 overflow skip: stop the run (exit 1, one message) once the loss scale has fallen
-    below MIN_LOSS_SCALE, where the gradients are not finite at any scale."""
-    if scaler.get_scale() < MIN_LOSS_SCALE:
-        sys.exit(f"error: the fp16 loss scale fell below {MIN_LOSS_SCALE:g} after {scaler_skips} overflow skips "
-                 f"({where}): the gradients are not finite at any scale; stopping. last.pt and best.pt hold the "
-                 "last good epoch. Try --dtype bf16 or fp32, or a lower --lr.")
 
 
 def save_atomic(obj, path: str) -> None:
@@ -921,31 +961,73 @@ def save_atomic(obj, path: str) -> None:
             os.remove(tmp)
 
 
-def check_writable_dir(path: str) -> None:
-    """Create `path` if needed and prove it takes a file; ValueError naming it otherwise."""
-    try:
-        os.makedirs(path, exist_ok=True)
-        probe = os.path.join(path, f".write_test_{os.getpid()}")
-        with open(probe, "w"):
-            pass
-        os.remove(probe)
-    except OSError as error:
-        raise ValueError(f"run folder {path!r} is not writable ({error.strerror}): choose another --run-dir") from None
+def save_last(run: Run, args, loop: LoopState, generator, optimizer, scaler, **state_dicts) -> None:
+    """last.pt: everything a resumed run needs to continue where this one stands (state_dicts:
+    model=..., and a script's own parts), written atomically."""
+    save_atomic(
+        {
+            **state_dicts,
+            "args": asdict(args),
+            "script": run.script,
+            "epoch": loop.epoch - (loop.batch == 0),
+            "gradient_updates": loop.gradient_updates,
+            "optimizer": optimizer.state_dict(),
+            "scaler": scaler.state_dict(),
+            "loop": loop.state_dict(),
+            "rng": rng_state(generator),
+        },
+        os.path.join(run.path, "last.pt"),
+    )
 
 
-def rng_state(generator: torch.Generator) -> dict:
-    """Every random state a run draws from, as tensors and plain values (loadable with weights_only)."""
-    kind, keys, pos, has_gauss, gauss = np.random.get_state()
-    return {"python": random.getstate(), "numpy": (kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, gauss),
-            "torch": torch.get_rng_state(), "generator": generator.get_state(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+def save_best(run: Run, args, loop: LoopState, **state_dicts) -> None:
+    """best.pt: the weights (state_dicts) at the best validation cost so far, written atomically."""
+    save_atomic(
+        {
+            **state_dicts,
+            "args": asdict(args),
+            "script": run.script,
+            "epoch": loop.best_epoch,
+            "gradient_updates": loop.gradient_updates,
+            "val_cost": loop.best_val_cost,
+        },
+        os.path.join(run.path, "best.pt"),
+    )
 
 
-def set_rng_state(state: dict, generator: torch.Generator) -> None:
-    random.setstate(state["python"])
-    kind, keys, pos, has_gauss, gauss = state["numpy"]
-    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
-    torch.set_rng_state(state["torch"])
-    generator.set_state(state["generator"])
-    if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+def load_best(run: Run, args, **kwargs):
+    """(the policy of best.pt, read back from disk, on the run's device; the checkpoint dict)."""
+    best = torch.load(os.path.join(run.path, "best.pt"), map_location=run.device, weights_only=True)
+    policy = build_policy(run.env, args, **kwargs)
+    policy.load_state_dict(best["model"])
+    return policy.to(run.device), best
+
+
+def finish_run(run: Run, args, loop: LoopState, writer: SummaryWriter, best: dict, test_cost: float, **more) -> None:
+    """Log test/cost, write result.json (more: a script's extra test results), print the summary."""
+    writer.add_scalar("test/cost", test_cost, best["epoch"])
+    wall_time = loop.wall_time()
+    result = {
+        "env": run.env.name,
+        "algorithm": args.exp_name,
+        "seed": args.seed,
+        "best_epoch": best["epoch"],
+        "best_val_cost": best["val_cost"],
+        "test_cost": test_cost,
+        **more,
+        "gradient_updates": loop.gradient_updates,
+        "skipped_updates": loop.skipped_updates,
+        "scaler_skips": loop.scaler_skips,
+        "instances": loop.instances,
+        "wall_time_s": wall_time,
+        "args": asdict(args),
+    }
+    with open(os.path.join(run.path, "result.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    extra = "".join(f"{key} {value:.4f}, " for key, value in more.items())
+    print(
+        f"{run.env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} ({extra}best epoch "
+        f"{best['epoch']}, val {best['val_cost']:.4f}), {loop.gradient_updates} gradient updates, "
+        f"{wall_time:.0f}s -> {run.path}"
+    )
+    writer.close()

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from common import evaluate, generate, index_instances, kool_dataset, mean_over_decisions, merge_minibatches, tour_cost
-from common import backward_and_clip, build_policy, check_args, fail, finish_run, install_stop_handlers, load_best
+from common import backward_and_clip, build_policy, check_args, finish_run, install_stop_handlers, load_best
 from common import minibatch_count, open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
 
 
@@ -169,9 +169,11 @@ if __name__ == "__main__":
     args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
     args.updates_per_batch = args.update_epochs * args.num_minibatches
     args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
-    print(f"{'resuming' if run.resumed else 'run'} {run.path}: {device}, autocast {amp_dtype}, "
-          f"{args.num_batches_per_epoch} batches/epoch, {args.updates_per_batch} gradient update(s)/batch, "
-          f"{args.total_gradient_updates} planned in total")
+    print(
+        f"{'resuming' if run.resumed else 'run'} {run.path}: {device}, autocast {amp_dtype}, "
+        f"{args.num_batches_per_epoch} batches/epoch, {args.updates_per_batch} gradient update(s)/batch, "
+        f"{args.total_gradient_updates} planned in total"
+    )
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -192,7 +194,12 @@ if __name__ == "__main__":
     # A resumed run takes the weights, the optimizer, every random state and the loop state from last.pt.
     loop = restore(run, generator, optimizer, scaler, model=policy)
     writer = open_writer(run, args, loop)
-    stop_signals = install_stop_handlers()  # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
+    stop_signals = install_stop_handlers()
+
+    def save_checkpoint():  # last.pt: everything a resumed run needs to continue where this one stands
+        save_last(run, args, loop, generator, optimizer, scaler, model=policy.state_dict())
+
+    # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
 
     for epoch in range(loop.epoch, args.epochs):
         policy.train()
@@ -203,12 +210,9 @@ if __name__ == "__main__":
             batch_size = min(args.batch_size, args.train_size - batch_idx * args.batch_size)
             instance = generate(env, batch_size, device, generator)
 
-            # ROLLOUT: a pair of samples per instance at temperature T, without gradients, one minibatch
-            # (whole pairs) at a time. In train mode batch norm normalizes with the statistics of the
-            # instances in one forward pass, so each minibatch is sampled in a pass of its own, and its old
-            # log-likelihoods are scored with that same composition by the scorer the updates use: the ratio
-            # compares each trajectory with the policy that drew it, and is exactly 1 at the first update in
-            # any precision. (--rl4co: the whole batch in one pass, as RL4CO does.)
+            # ROLLOUT: a pair of samples per instance at temperature T, without gradients, each minibatch
+            # (whole pairs) in a forward pass of its own: batch norm normalizes over one pass, so the old
+            # log-likelihoods come from the very policy that sampled (docstring). --rl4co: one pass.
             minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)  # (b,) each
             mb_instances = [index_instances(instance, mb) for mb in minibatches]  # gathered once for K epochs
             with torch.no_grad(), autocast():
@@ -218,9 +222,12 @@ if __name__ == "__main__":
                 else:
                     # One encoder pass per minibatch serves its sampling and its old log-likelihoods.
                     caches = [policy.encode(mb_instance) for mb_instance in mb_instances]
-                    parts = [policy.sample(mb_inst, 2, temperature=temperature, cache=cache,
-                                           need_log_likelihood=False).actions
-                             for mb_inst, cache in zip(mb_instances, caches)]  # (b, 2, T_j)
+                    parts = [
+                        policy.sample(
+                            mb_inst, 2, temperature=temperature, cache=cache, need_log_likelihood=False
+                        ).actions
+                        for mb_inst, cache in zip(mb_instances, caches)
+                    ]  # (b, 2, T_j)
                     actions = merge_minibatches(parts, minibatches, batch_size)  # (B, 2, T)
                     old_log_likelihood = torch.empty(actions.shape[:2], device=device)  # (B, 2)
                     for mb, mb_inst, cache in zip(minibatches, mb_instances, caches):
@@ -242,17 +249,26 @@ if __name__ == "__main__":
                     with autocast():
                         out = policy.score(mb_inst, actions[mb], temperature=temperature)
                     loss, approx_kl, clipfrac = p3o_loss(
-                        out.log_likelihood, old_log_likelihood[mb], advantage[mb], args.clip_coef)
-                    grad_norm = backward_and_clip(loss, policy.parameters(), optimizer, scaler, args.max_grad_norm,
-                                                  clip_scaled=args.rl4co_clip_scaled_gradients)
+                        out.log_likelihood, old_log_likelihood[mb], advantage[mb], args.clip_coef
+                    )
+                    grad_norm = backward_and_clip(
+                        loss,
+                        policy.parameters(),
+                        optimizer,
+                        scaler,
+                        args.max_grad_norm,
+                        args.rl4co_clip_scaled_gradients,
+                    )
                     # A non-finite loss or gradient skips the step and is counted (common.update_is_finite).
                     if update_is_finite(loss, grad_norm, scaler, loop, args.max_consecutive_skips, epoch, batch_idx):
                         scaler.step(optimizer)  # optimizer.step() at the current loss scale
                         loop.gradient_updates += 1
                     scaler.update()
                     entropy = mean_over_decisions(out.entropy, out.decisions)
-                    for key, scalar in [("policy_loss", loss), ("grad_norm", grad_norm), ("approx_kl", approx_kl),
-                                        ("clipfrac", clipfrac), ("entropy", entropy)]:
+                    batch_stats = dict(
+                        policy_loss=loss, grad_norm=grad_norm, approx_kl=approx_kl, clipfrac=clipfrac, entropy=entropy
+                    )
+                    for key, scalar in batch_stats.items():
                         stats[key].append(scalar.detach())
             loop.instances += batch_size
 
@@ -273,7 +289,7 @@ if __name__ == "__main__":
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)
             if stop_signals:
                 loop.epoch, loop.batch = epoch, batch_idx + 1
-                save_last(run, args, loop, generator, optimizer, scaler, model=policy.state_dict())
+                save_checkpoint()
                 stop_run(run, writer, stop_signals)
 
         train_time = time.time() - epoch_start
@@ -289,11 +305,14 @@ if __name__ == "__main__":
             save_best(run, args, loop, model=policy.state_dict())
         train_cost, loop.epoch_costs = np.mean(loop.epoch_costs), []
         loop.epoch, loop.batch = epoch + 1, 0
-        save_last(run, args, loop, generator, optimizer, scaler, model=policy.state_dict())  # the epoch's last act
-        print(f"epoch {epoch}: train cost {train_cost:.4f}, val cost {val_cost:.4f} (best {loop.best_val_cost:.4f} "
-              f"@ {loop.best_epoch}), temperature {temperature:.2f}, {loop.gradient_updates} updates, "
-              f"{1000 * train_time / max(1, args.num_batches_per_epoch - first_batch):.0f} ms/batch, "
-              f"epoch {time.time() - epoch_start:.1f}s", flush=True)
+        save_checkpoint()  # the epoch's last act
+        print(
+            f"epoch {epoch}: train cost {train_cost:.4f}, val cost {val_cost:.4f} (best {loop.best_val_cost:.4f} "
+            f"@ {loop.best_epoch}), temperature {temperature:.2f}, {loop.gradient_updates} updates, "
+            f"{1000 * train_time / max(1, args.num_batches_per_epoch - first_batch):.0f} ms/batch, "
+            f"epoch {time.time() - epoch_start:.1f}s",
+            flush=True,
+        )
 
     # TEST: reload the best checkpoint from disk and evaluate it on the fixed test set
     best_policy, best = load_best(run, args)

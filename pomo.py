@@ -21,16 +21,15 @@ import math
 import os
 import random
 import time
-from collections import defaultdict
 from dataclasses import dataclass
 from typing import Literal, Optional
 
 import numpy as np
 import torch
 
-from common import evaluate, generate, index_instances, kool_dataset, mean_over_decisions, merge_minibatches, tour_cost
-from common import backward_and_clip, build_policy, check_args, fail, finish_run, install_stop_handlers, load_best
-from common import minibatch_count, open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
+from common import evaluate, generate, kool_dataset, mean_over_decisions, tour_cost
+from common import backward_and_clip, build_policy, fail, finish_run, install_stop_handlers, load_best
+from common import open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
 
 
 @dataclass
@@ -119,15 +118,19 @@ if __name__ == "__main__":
         print("--rl4co: --normalization instance --no-graph-context --augment")
     # Algorithm specific checks
     if not 2 <= args.num_starts <= env.num_loc:
-        fail(f"--num-starts {args.num_starts} is invalid for {env.name}: expected 2..{env.num_loc} "
-             f"(distinct start {'customers' if env.problem == 'cvrp' else 'nodes'})")
+        fail(
+            f"--num-starts {args.num_starts} is invalid for {env.name}: expected 2..{env.num_loc} "
+            f"(distinct start {'customers' if env.problem == 'cvrp' else 'nodes'})"
+        )
     # GRADIENT UPDATES: one per batch
     args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
     args.updates_per_batch = 1
     args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
-    print(f"{'resuming' if run.resumed else 'run'} {run.path}: {device}, autocast {amp_dtype}, "
-          f"{args.num_batches_per_epoch} batches/epoch, {args.updates_per_batch} gradient update(s)/batch, "
-          f"{args.total_gradient_updates} planned in total")
+    print(
+        f"{'resuming' if run.resumed else 'run'} {run.path}: {device}, autocast {amp_dtype}, "
+        f"{args.num_batches_per_epoch} batches/epoch, {args.updates_per_batch} gradient update(s)/batch, "
+        f"{args.total_gradient_updates} planned in total"
+    )
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -148,7 +151,12 @@ if __name__ == "__main__":
     # A resumed run takes the weights, the optimizer, every random state and the loop state from last.pt.
     loop = restore(run, generator, optimizer, scaler, model=policy)
     writer = open_writer(run, args, loop)
-    stop_signals = install_stop_handlers()  # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
+    stop_signals = install_stop_handlers()
+
+    def save_checkpoint():  # last.pt: everything a resumed run needs to continue where this one stands
+        save_last(run, args, loop, generator, optimizer, scaler, model=policy.state_dict())
+
+    # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
 
     for epoch in range(loop.epoch, args.epochs):
         policy.train()
@@ -164,8 +172,9 @@ if __name__ == "__main__":
             with autocast():
                 cache = policy.encode(instance)
                 with torch.no_grad():
-                    actions = policy.sample(instance, args.num_starts, multistart=True, cache=cache.detach(),
-                                            need_log_likelihood=False).actions  # (B, G, T)
+                    actions = policy.sample(
+                        instance, args.num_starts, multistart=True, cache=cache.detach(), need_log_likelihood=False
+                    ).actions  # (B, G, T)
                 scored = policy.score(instance, actions, multistart=True, cache=cache)  # (B, G), entropy (B, G, T)
             cost = tour_cost(env, instance, actions)  # (B, G)
 
@@ -178,6 +187,7 @@ if __name__ == "__main__":
                 loop.gradient_updates += 1
             scaler.update()
             loop.instances += batch_size
+
             # LOGGING (the .item() calls sync with the GPU once per batch)
             loop.epoch_costs.append(cost.mean().item())
             writer.add_scalar("charts/cost", loop.epoch_costs[-1], loop.instances)
@@ -191,20 +201,32 @@ if __name__ == "__main__":
             writer.add_scalar("losses/policy_loss", loss.item(), loop.instances)
             writer.add_scalar("losses/grad_norm", grad_norm.item(), loop.instances)
             writer.add_scalar("losses/advantage_std", advantage.std().item(), loop.instances)
-            writer.add_scalar("losses/entropy", mean_over_decisions(scored.entropy, scored.decisions).item(), loop.instances)
+            writer.add_scalar(
+                "losses/entropy", mean_over_decisions(scored.entropy, scored.decisions).item(), loop.instances
+            )
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)
             if stop_signals:
                 loop.epoch, loop.batch = epoch, batch_idx + 1
-                save_last(run, args, loop, generator, optimizer, scaler, model=policy.state_dict())
+                save_checkpoint()
                 stop_run(run, writer, stop_signals)
 
         train_time = time.time() - epoch_start
         if device.type == "cuda":
             writer.add_scalar("charts/peak_memory_gb", torch.cuda.max_memory_allocated(device) / 2**30, epoch)
         # VALIDATION (best of the G starts; single-start greedy beside it), CHECKPOINTS
-        val_cost = evaluate(policy, val_set, args.eval_batch_size, num_starts=args.num_starts, amp_dtype=amp_dtype,
-                            augment=args.augment).mean().item()
+        val_cost = (
+            evaluate(
+                policy,
+                val_set,
+                args.eval_batch_size,
+                num_starts=args.num_starts,
+                amp_dtype=amp_dtype,
+                augment=args.augment,
+            )
+            .mean()
+            .item()
+        )
         val_cost_single = evaluate(policy, val_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
         writer.add_scalar("val/cost", val_cost, epoch)
         writer.add_scalar("val/cost_vs_updates", val_cost, loop.gradient_updates)
@@ -215,16 +237,29 @@ if __name__ == "__main__":
             save_best(run, args, loop, model=policy.state_dict())
         train_cost, loop.epoch_costs = np.mean(loop.epoch_costs), []
         loop.epoch, loop.batch = epoch + 1, 0
-        save_last(run, args, loop, generator, optimizer, scaler, model=policy.state_dict())  # the epoch's last act
-        print(f"epoch {epoch}: train cost {train_cost:.4f}, val cost {val_cost:.4f} (best {loop.best_val_cost:.4f} "
-              f"@ {loop.best_epoch}), single-start {val_cost_single:.4f}, {loop.gradient_updates} updates, "
-              f"{1000 * train_time / max(1, args.num_batches_per_epoch - first_batch):.0f} ms/batch, "
-              f"epoch {time.time() - epoch_start:.1f}s", flush=True)
+        save_checkpoint()  # the epoch's last act
+        print(
+            f"epoch {epoch}: train cost {train_cost:.4f}, val cost {val_cost:.4f} (best {loop.best_val_cost:.4f} "
+            f"@ {loop.best_epoch}), single-start {val_cost_single:.4f}, {loop.gradient_updates} updates, "
+            f"{1000 * train_time / max(1, args.num_batches_per_epoch - first_batch):.0f} ms/batch, "
+            f"epoch {time.time() - epoch_start:.1f}s",
+            flush=True,
+        )
 
     # TEST: reload the best checkpoint from disk and evaluate it on the fixed test set
     best_policy, best = load_best(run, args, graph_context=args.graph_context)
-    test_cost = evaluate(best_policy, test_set, args.eval_batch_size, num_starts=args.num_starts, amp_dtype=amp_dtype,
-                         augment=args.augment).mean().item()
+    test_cost = (
+        evaluate(
+            best_policy,
+            test_set,
+            args.eval_batch_size,
+            num_starts=args.num_starts,
+            amp_dtype=amp_dtype,
+            augment=args.augment,
+        )
+        .mean()
+        .item()
+    )
     test_cost_single = evaluate(best_policy, test_set, args.eval_batch_size, amp_dtype=amp_dtype).mean().item()
     writer.add_scalar("test/cost_single", test_cost_single, best["epoch"])
     finish_run(run, args, loop, writer, best, test_cost, test_cost_single=test_cost_single)

@@ -39,8 +39,17 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from common import Encoder, evaluate, generate, index_instances, kool_dataset, mean_over_decisions, merge_minibatches, tour_cost
-from common import backward_and_clip, build_policy, check_args, fail, finish_run, install_stop_handlers, load_best
+from common import (
+    Encoder,
+    evaluate,
+    generate,
+    index_instances,
+    kool_dataset,
+    mean_over_decisions,
+    merge_minibatches,
+    tour_cost,
+)
+from common import backward_and_clip, build_policy, check_args, finish_run, install_stop_handlers, load_best
 from common import minibatch_count, open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
 
 
@@ -136,8 +145,17 @@ def ppo_advantage(cost: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
     return value.detach() - cost
 
 
-def ppo_loss(log_likelihood, old_log_likelihood, advantage, value, cost, entropy,
-             clip_coef: float, vf_coef: float, ent_coef: float):
+def ppo_loss(
+    log_likelihood,
+    old_log_likelihood,
+    advantage,
+    value,
+    cost,
+    entropy,
+    clip_coef: float,
+    vf_coef: float,
+    ent_coef: float,
+):
     """Clipped surrogate on the trajectory-level ratio + vf_coef * Huber(V, C) - ent_coef * entropy.
 
     log_likelihood, old_log_likelihood, advantage, value, cost: (b,); entropy: (b, T) per step.
@@ -176,8 +194,10 @@ if __name__ == "__main__":
         args.reuse_train_set = args.rl4co_full_batch_rollout = args.rl4co_minibatch_advantage = True
         args.rl4co_critic_from_actor = args.rl4co_clip_scaled_gradients = True
         args.max_grad_norm = 0.5
-        print("--rl4co: --reuse-train-set --rl4co-full-batch-rollout --rl4co-minibatch-advantage "
-              "--rl4co-critic-from-actor --rl4co-clip-scaled-gradients --max-grad-norm 0.5")
+        print(
+            "--rl4co: --reuse-train-set --rl4co-full-batch-rollout --rl4co-minibatch-advantage "
+            "--rl4co-critic-from-actor --rl4co-clip-scaled-gradients --max-grad-norm 0.5"
+        )
     # Algorithm specific checks
     check_args(args, ["update_epochs"], lambda v: v >= 1, "an integer >= 1")
     check_args(args, ["clip_coef", "critic_hidden"], lambda v: v > 0, "a number > 0")
@@ -187,9 +207,11 @@ if __name__ == "__main__":
     args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
     args.updates_per_batch = args.update_epochs * args.num_minibatches
     args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
-    print(f"{'resuming' if run.resumed else 'run'} {run.path}: {device}, autocast {amp_dtype}, "
-          f"{args.num_batches_per_epoch} batches/epoch, {args.updates_per_batch} gradient update(s)/batch, "
-          f"{args.total_gradient_updates} planned in total")
+    print(
+        f"{'resuming' if run.resumed else 'run'} {run.path}: {device}, autocast {amp_dtype}, "
+        f"{args.num_batches_per_epoch} batches/epoch, {args.updates_per_batch} gradient update(s)/batch, "
+        f"{args.total_gradient_updates} planned in total"
+    )
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -218,7 +240,12 @@ if __name__ == "__main__":
     # A resumed run takes the weights, the optimizer, every random state and the loop state from last.pt.
     loop = restore(run, generator, optimizer, scaler, model=policy, critic=critic)
     writer = open_writer(run, args, loop)
-    stop_signals = install_stop_handlers()  # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
+    stop_signals = install_stop_handlers()
+
+    def save_checkpoint():  # last.pt: everything a resumed run needs to continue where this one stands
+        save_last(run, args, loop, generator, optimizer, scaler, model=policy.state_dict(), critic=critic.state_dict())
+
+    # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
 
     for epoch in range(loop.epoch, args.epochs):
         policy.train()
@@ -233,12 +260,9 @@ if __name__ == "__main__":
             else:
                 instance = generate(env, batch_size, device, generator)
 
-            # ROLLOUT: one sample per instance at T = 1, without gradients, one minibatch at a time. In
-            # train mode batch norm normalizes with the statistics of the instances in one forward pass, so
-            # each minibatch is sampled in a pass of its own, and its old log-likelihoods are scored with
-            # that same composition by the scorer the updates use: the ratio compares each trajectory with
-            # the policy that drew it, and is exactly 1 at the first update in any precision. (--rl4co: the
-            # whole batch in one pass, as RL4CO does.)
+            # ROLLOUT: one sample per instance at T = 1, without gradients, each minibatch in a forward
+            # pass of its own: batch norm normalizes over one pass, so the old log-likelihoods and values
+            # come from the very networks that sampled (docstring). --rl4co: one pass.
             minibatches = torch.randperm(batch_size, device=device).tensor_split(args.num_minibatches)  # (b,) each
             mb_instances = [index_instances(instance, mb) for mb in minibatches]  # gathered once for K epochs
             with torch.no_grad(), autocast():
@@ -248,8 +272,10 @@ if __name__ == "__main__":
                 else:
                     # One encoder pass per minibatch serves its sampling and its old log-likelihoods.
                     caches = [policy.encode(mb_instance) for mb_instance in mb_instances]
-                    parts = [policy.sample(mb_inst, cache=cache, need_log_likelihood=False).actions
-                             for mb_inst, cache in zip(mb_instances, caches)]  # (b, 1, T_j)
+                    parts = [
+                        policy.sample(mb_inst, cache=cache, need_log_likelihood=False).actions
+                        for mb_inst, cache in zip(mb_instances, caches)
+                    ]  # (b, 1, T_j)
                     actions = merge_minibatches(parts, minibatches, batch_size)  # (B, 1, T)
                     old_log_likelihood = torch.empty(actions.shape[:2], device=device)  # (B, 1)
                     for mb, mb_inst, cache in zip(minibatches, mb_instances, caches):
@@ -277,20 +303,37 @@ if __name__ == "__main__":
                     # RL4CO: the advantage from the current critic, after the updates so far.
                     mb_advantage = ppo_advantage(cost[mb], value) if args.rl4co_minibatch_advantage else advantage[mb]
                     loss, policy_loss, value_loss, approx_kl, clipfrac = ppo_loss(
-                        out.log_likelihood[:, 0], old_log_likelihood[mb], mb_advantage, value, cost[mb],
-                        out.entropy[:, 0], args.clip_coef, args.vf_coef, args.ent_coef)
-                    grad_norm = backward_and_clip(loss, parameters, optimizer, scaler, args.max_grad_norm,
-                                                  clip_scaled=args.rl4co_clip_scaled_gradients)
+                        out.log_likelihood[:, 0],
+                        old_log_likelihood[mb],
+                        mb_advantage,
+                        value,
+                        cost[mb],
+                        out.entropy[:, 0],
+                        args.clip_coef,
+                        args.vf_coef,
+                        args.ent_coef,
+                    )
+                    grad_norm = backward_and_clip(
+                        loss, parameters, optimizer, scaler, args.max_grad_norm, args.rl4co_clip_scaled_gradients
+                    )
                     # A non-finite loss or gradient skips the step and is counted (common.update_is_finite).
                     if update_is_finite(loss, grad_norm, scaler, loop, args.max_consecutive_skips, epoch, batch_idx):
                         scaler.step(optimizer)  # optimizer.step() at the current loss scale
                         loop.gradient_updates += 1
                     scaler.update()
                     entropy = mean_over_decisions(out.entropy, out.decisions)
-                    for key, scalar in [("policy_loss", policy_loss), ("value_loss", value_loss), ("grad_norm", grad_norm),
-                                        ("approx_kl", approx_kl), ("clipfrac", clipfrac), ("entropy", entropy)]:
+                    batch_stats = dict(
+                        policy_loss=policy_loss,
+                        value_loss=value_loss,
+                        grad_norm=grad_norm,
+                        approx_kl=approx_kl,
+                        clipfrac=clipfrac,
+                        entropy=entropy,
+                    )
+                    for key, scalar in batch_stats.items():
                         stats[key].append(scalar.detach())
             loop.instances += batch_size
+
             # LOGGING (the .item() calls sync with the GPU once per batch)
             loop.epoch_costs.append(cost.mean().item())
             writer.add_scalar("charts/cost", loop.epoch_costs[-1], loop.instances)
@@ -308,7 +351,7 @@ if __name__ == "__main__":
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)
             if stop_signals:
                 loop.epoch, loop.batch = epoch, batch_idx + 1
-                save_last(run, args, loop, generator, optimizer, scaler, model=policy.state_dict(), critic=critic.state_dict())
+                save_checkpoint()
                 stop_run(run, writer, stop_signals)
 
         train_time = time.time() - epoch_start
@@ -324,12 +367,14 @@ if __name__ == "__main__":
             save_best(run, args, loop, model=policy.state_dict(), critic=critic.state_dict())
         train_cost, loop.epoch_costs = np.mean(loop.epoch_costs), []
         loop.epoch, loop.batch = epoch + 1, 0
-        save_last(run, args, loop, generator, optimizer, scaler, model=policy.state_dict(),
-                  critic=critic.state_dict())  # the epoch's last act
-        print(f"epoch {epoch}: train cost {train_cost:.4f}, val cost {val_cost:.4f} (best {loop.best_val_cost:.4f} "
-              f"@ {loop.best_epoch}), {loop.gradient_updates} updates, "
-              f"{1000 * train_time / max(1, args.num_batches_per_epoch - first_batch):.0f} ms/batch, "
-              f"epoch {time.time() - epoch_start:.1f}s", flush=True)
+        save_checkpoint()  # the epoch's last act
+        print(
+            f"epoch {epoch}: train cost {train_cost:.4f}, val cost {val_cost:.4f} (best {loop.best_val_cost:.4f} "
+            f"@ {loop.best_epoch}), {loop.gradient_updates} updates, "
+            f"{1000 * train_time / max(1, args.num_batches_per_epoch - first_batch):.0f} ms/batch, "
+            f"epoch {time.time() - epoch_start:.1f}s",
+            flush=True,
+        )
 
     # TEST: reload the best checkpoint from disk and evaluate it on the fixed test set
     best_policy, best = load_best(run, args)

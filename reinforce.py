@@ -18,21 +18,19 @@ Usage:
 """
 
 import copy
-import copy
 import math
 import os
 import random
 import time
-from collections import defaultdict
 from dataclasses import dataclass
 from typing import Literal, Optional
 
 import numpy as np
 import torch
 
-from common import evaluate, generate, index_instances, kool_dataset, mean_over_decisions, merge_minibatches, tour_cost
+from common import evaluate, generate, kool_dataset, mean_over_decisions, tour_cost
 from common import backward_and_clip, build_policy, check_args, fail, finish_run, install_stop_handlers, load_best
-from common import minibatch_count, open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
+from common import open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
 
 
 @dataclass
@@ -183,15 +181,24 @@ class RolloutBaseline:
         """Compare the policy with the frozen one; replace it if better at p < bl_alpha."""
         candidate = evaluate(policy, self.eval_set, self.args.eval_batch_size, amp_dtype=self.amp_dtype)
         t, p = one_sided_paired_ttest(candidate, self.eval_costs)
-        info = {"candidate_cost": candidate.mean().item(), "baseline_cost": self.eval_costs.mean().item(),
-                "p_value": p, "updated": float(t < 0 and p < self.args.bl_alpha)}
+        info = {
+            "candidate_cost": candidate.mean().item(),
+            "baseline_cost": self.eval_costs.mean().item(),
+            "p_value": p,
+            "updated": float(t < 0 and p < self.args.bl_alpha),
+        }
         if info["updated"]:
             self.update(policy)
         return info
 
     def state_dict(self):
-        return {"policy": self.policy.state_dict(), "eval_set": self.eval_set, "eval_costs": self.eval_costs,
-                "ema": self.ema, "generator": self.generator.get_state()}
+        return {
+            "policy": self.policy.state_dict(),
+            "eval_set": self.eval_set,
+            "eval_costs": self.eval_costs,
+            "ema": self.ema,
+            "generator": self.generator.get_state(),
+        }
 
 
 if __name__ == "__main__":
@@ -203,15 +210,19 @@ if __name__ == "__main__":
     # Algorithm specific checks
     check_args(args, ["bl_eval_size"], lambda v: v >= 1, "an integer >= 1")
     if not 0 <= args.bl_ema_beta < 1 or not 0 < args.bl_alpha < 1 or args.bl_warmup_epochs < 0:
-        fail(f"--bl-ema-beta {args.bl_ema_beta}, --bl-alpha {args.bl_alpha}, --bl-warmup-epochs "
-             f"{args.bl_warmup_epochs}: expected beta in [0, 1), alpha in (0, 1), warm-up epochs >= 0")
+        fail(
+            f"--bl-ema-beta {args.bl_ema_beta}, --bl-alpha {args.bl_alpha}, --bl-warmup-epochs "
+            f"{args.bl_warmup_epochs}: expected beta in [0, 1), alpha in (0, 1), warm-up epochs >= 0"
+        )
     # GRADIENT UPDATES: one per batch
     args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
     args.updates_per_batch = 1
     args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
-    print(f"{'resuming' if run.resumed else 'run'} {run.path}: {device}, autocast {amp_dtype}, "
-          f"{args.num_batches_per_epoch} batches/epoch, {args.updates_per_batch} gradient update(s)/batch, "
-          f"{args.total_gradient_updates} planned in total")
+    print(
+        f"{'resuming' if run.resumed else 'run'} {run.path}: {device}, autocast {amp_dtype}, "
+        f"{args.num_batches_per_epoch} batches/epoch, {args.updates_per_batch} gradient update(s)/batch, "
+        f"{args.total_gradient_updates} planned in total"
+    )
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -233,7 +244,14 @@ if __name__ == "__main__":
     # A resumed run takes the weights, the optimizer, every random state and the loop state from last.pt.
     loop = restore(run, generator, optimizer, scaler, model=policy)
     writer = open_writer(run, args, loop)
-    stop_signals = install_stop_handlers()  # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
+    stop_signals = install_stop_handlers()
+
+    def save_checkpoint():  # last.pt: everything a resumed run needs to continue where this one stands
+        save_last(
+            run, args, loop, generator, optimizer, scaler, model=policy.state_dict(), baseline=baseline.state_dict()
+        )
+
+    # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
 
     for epoch in range(loop.epoch, args.epochs):
         policy.train(not (args.rl4co_eval_mode and epoch > 0))
@@ -248,7 +266,9 @@ if __name__ == "__main__":
             with autocast():
                 cache = policy.encode(instance)
                 with torch.no_grad():
-                    actions = policy.sample(instance, cache=cache.detach(), need_log_likelihood=False).actions  # (B, 1, T)
+                    actions = policy.sample(
+                        instance, cache=cache.detach(), need_log_likelihood=False
+                    ).actions  # (B, 1, T)
                 scored = policy.score(instance, actions, cache=cache)  # log-likelihood (B, 1), entropy (B, 1, T)
             cost = tour_cost(env, instance, actions)[:, 0]  # (B,)
 
@@ -262,6 +282,7 @@ if __name__ == "__main__":
                 loop.gradient_updates += 1
             scaler.update()
             loop.instances += batch_size
+
             # LOGGING (the .item() calls sync with the GPU once per batch)
             loop.epoch_costs.append(cost.mean().item())
             writer.add_scalar("charts/cost", loop.epoch_costs[-1], loop.instances)
@@ -275,12 +296,14 @@ if __name__ == "__main__":
             writer.add_scalar("losses/policy_loss", loss.item(), loop.instances)
             writer.add_scalar("losses/grad_norm", grad_norm.item(), loop.instances)
             writer.add_scalar("losses/advantage_std", advantage.std().item() if batch_size > 1 else 0.0, loop.instances)
-            writer.add_scalar("losses/entropy", mean_over_decisions(scored.entropy, scored.decisions).item(), loop.instances)
+            writer.add_scalar(
+                "losses/entropy", mean_over_decisions(scored.entropy, scored.decisions).item(), loop.instances
+            )
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)
             if stop_signals:
                 loop.epoch, loop.batch = epoch, batch_idx + 1
-                save_last(run, args, loop, generator, optimizer, scaler, model=policy.state_dict(), baseline=baseline.state_dict())
+                save_checkpoint()
                 stop_run(run, writer, stop_signals)
 
         train_time = time.time() - epoch_start
@@ -299,13 +322,15 @@ if __name__ == "__main__":
             save_best(run, args, loop, model=policy.state_dict())
         train_cost, loop.epoch_costs = np.mean(loop.epoch_costs), []
         loop.epoch, loop.batch = epoch + 1, 0
-        save_last(run, args, loop, generator, optimizer, scaler, model=policy.state_dict(),
-                  baseline=baseline.state_dict())  # the epoch's last act
-        print(f"epoch {epoch}: train cost {train_cost:.4f}, val cost {val_cost:.4f} (best {loop.best_val_cost:.4f} "
-              f"@ {loop.best_epoch}), baseline "
-              f"{'updated' if bl_info['updated'] else 'kept'} (p={bl_info['p_value']:.3g}), {loop.gradient_updates} updates, "
-              f"{1000 * train_time / max(1, args.num_batches_per_epoch - first_batch):.0f} ms/batch, "
-              f"epoch {time.time() - epoch_start:.1f}s", flush=True)
+        save_checkpoint()  # the epoch's last act
+        print(
+            f"epoch {epoch}: train cost {train_cost:.4f}, val cost {val_cost:.4f} (best {loop.best_val_cost:.4f} "
+            f"@ {loop.best_epoch}), baseline "
+            f"{'updated' if bl_info['updated'] else 'kept'} (p={bl_info['p_value']:.3g}), {loop.gradient_updates} updates, "
+            f"{1000 * train_time / max(1, args.num_batches_per_epoch - first_batch):.0f} ms/batch, "
+            f"epoch {time.time() - epoch_start:.1f}s",
+            flush=True,
+        )
 
     # TEST: reload the best checkpoint from disk and evaluate it on the fixed test set
     best_policy, best = load_best(run, args)

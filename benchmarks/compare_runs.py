@@ -21,7 +21,9 @@ def epoch_curves(run_path):
     get = lambda tag: [(e.step, e.value) for e in events.Scalars(tag)]  # noqa: E731
     val, updates = get("val/cost"), get("val/cost_vs_updates")
     train = get("charts/cost")  # step = training instances seen
-    train_size = torch.load(os.path.join(run_path, "last.pt"), map_location="cpu", weights_only=True)["args"]["train_size"]
+    train_size = torch.load(os.path.join(run_path, "last.pt"), map_location="cpu", weights_only=True)["args"][
+        "train_size"
+    ]
     rows = []
     for (epoch, cost), (update_count, _) in zip(val, updates):
         batch_costs = [c for seen, c in train if epoch * train_size < seen <= (epoch + 1) * train_size]
@@ -41,8 +43,10 @@ def main():
     curves = {label: epoch_curves(run) for label, run in zip(labels, opts.runs)}
     os.makedirs(opts.out, exist_ok=True)
     epochs = max(len(rows) for rows in curves.values())
-    lines = ["| epoch | " + " | ".join(f"{label}: val cost (train cost)" for label in labels) + " | updates |",
-             "|---|" + "---|" * len(labels) + "---|"]
+    lines = [
+        "| epoch | " + " | ".join(f"{label}: val cost (train cost)" for label in labels) + " | updates |",
+        "|---|" + "---|" * len(labels) + "---|",
+    ]
     for e in range(epochs):
         cells = [f"{rows[e][1]:.3f} ({rows[e][2]:.2f})" if e < len(rows) else "–" for rows in curves.values()]
         updates = next(rows[e][3] for rows in curves.values() if e < len(rows))
@@ -61,8 +65,14 @@ def main():
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, rows in curves.items():
         (line,) = ax.plot([r[0] for r in rows], [r[1] for r in rows], marker="o", label=f"{label}: validation (greedy)")
-        ax.plot([r[0] for r in rows], [r[2] for r in rows], linestyle="--", alpha=0.6, color=line.get_color(),
-                label=f"{label}: training (sampled)")
+        ax.plot(
+            [r[0] for r in rows],
+            [r[2] for r in rows],
+            linestyle="--",
+            alpha=0.6,
+            color=line.get_color(),
+            label=f"{label}: training (sampled)",
+        )
     ax.set_xlabel("epoch")
     ax.set_ylabel("cost")
     ax.legend(fontsize=8)

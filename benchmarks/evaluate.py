@@ -20,12 +20,26 @@ import time
 
 import torch
 
-from common import (AttentionModel, check_tours, dihedral8, index_instances, instances_to, kool_dataset, make_env,
-                    tour_cost)
+from common import (
+    AttentionModel,
+    check_tours,
+    dihedral8,
+    index_instances,
+    instances_to,
+    kool_dataset,
+    make_env,
+    tour_cost,
+)
 
 # Mean optimal / near-optimal cost on Kool et al.'s 10K test sets (seed 1234), their Table 1.
-PUBLISHED_REFERENCE = {"tsp20": ("Concorde", 3.84), "tsp50": ("Concorde", 5.70), "tsp100": ("Concorde", 7.76),
-                       "cvrp20": ("LKH-3", 6.14), "cvrp50": ("LKH-3", 10.38), "cvrp100": ("LKH-3", 15.65)}
+PUBLISHED_REFERENCE = {
+    "tsp20": ("Concorde", 3.84),
+    "tsp50": ("Concorde", 5.70),
+    "tsp100": ("Concorde", 7.76),
+    "cvrp20": ("LKH-3", 6.14),
+    "cvrp50": ("LKH-3", 10.38),
+    "cvrp100": ("LKH-3", 15.65),
+}
 MODES = ["greedy", "multistart", "aug", "aug_multistart", "sample"]
 
 
@@ -39,9 +53,9 @@ def best_costs(policy: AttentionModel, instance: dict, mode: str, num_starts: in
     if mode == "sample":
         out = policy.sample(instance, num_traj=num_samples, need_log_likelihood=False)
     elif mode.endswith("multistart"):
-        out = policy.greedy(instance, num_traj=num_starts, multistart=True, need_log_likelihood=False)
+        out = policy.greedy(instance, num_traj=num_starts, multistart=True)
     else:
-        out = policy.greedy(instance, need_log_likelihood=False)
+        out = policy.greedy(instance)
     check_tours(env, instance, out.actions)
     cost = tour_cost(env, instance, out.actions).min(dim=1).values  # (copies * B,) best trajectory
     return cost.view(copies, batch).min(dim=0).values  # (B,) best transform
@@ -50,8 +64,14 @@ def best_costs(policy: AttentionModel, instance: dict, mode: str, num_starts: in
 def load_policy(path: str, device) -> AttentionModel:
     checkpoint = torch.load(path, map_location=device, weights_only=True)
     args = checkpoint["args"]
-    policy = AttentionModel(make_env(args["env"]), args["embed_dim"], args["n_layers"], args["n_heads"],
-                            normalization=args["normalization"], graph_context=args.get("graph_context", True))
+    policy = AttentionModel(
+        make_env(args["env"]),
+        args["embed_dim"],
+        args["n_layers"],
+        args["n_heads"],
+        normalization=args["normalization"],
+        graph_context=args.get("graph_context", True),
+    )
     policy.load_state_dict(checkpoint["model"])
     return policy.to(device).eval()
 
@@ -97,8 +117,13 @@ def main():
             parser.error(f"--reference has {len(reference)} costs, fewer than --test-size {opts.test_size}")
     rows = []
     for mode in opts.modes:
-        per_instance = {"greedy": 1, "multistart": num_starts, "aug": 8, "aug_multistart": 8 * num_starts,
-                        "sample": opts.num_samples}[mode]
+        per_instance = {
+            "greedy": 1,
+            "multistart": num_starts,
+            "aug": 8,
+            "aug_multistart": 8 * num_starts,
+            "sample": opts.num_samples,
+        }[mode]
         batch_size = max(1, 4 * opts.batch_size // per_instance)
         start, costs = time.perf_counter(), []
         for begin in range(0, opts.test_size, batch_size):
@@ -107,18 +132,32 @@ def main():
         seconds = time.perf_counter() - start
         mean_cost = torch.cat(costs).double().mean().item()
         gap, against = gap_percent(mean_cost, env.name, opts.test_size, reference)
-        rows.append({"checkpoint": opts.checkpoint, "env": env.name, "mode": mode, "trajectories": per_instance,
-                     "instances": opts.test_size, "mean_cost": mean_cost, "gap_percent": gap, "gap_against": against,
-                     "instances_per_s": opts.test_size / seconds})
+        rows.append(
+            {
+                "checkpoint": opts.checkpoint,
+                "env": env.name,
+                "mode": mode,
+                "trajectories": per_instance,
+                "instances": opts.test_size,
+                "mean_cost": mean_cost,
+                "gap_percent": gap,
+                "gap_against": against,
+                "instances_per_s": opts.test_size / seconds,
+            }
+        )
     if opts.json:
         for row in rows:
             print(json.dumps(row))
         return
-    print(f"{opts.checkpoint}: {env.name}, first {opts.test_size} of Kool's test set, gap against {rows[0]['gap_against']}")
+    print(
+        f"{opts.checkpoint}: {env.name}, first {opts.test_size} of Kool's test set, gap against {rows[0]['gap_against']}"
+    )
     print("| mode | trajectories per instance | mean cost | gap | instances/s |\n|---|---|---|---|---|")
     for row in rows:
-        print(f"| {row['mode']} | {row['trajectories']} | {row['mean_cost']:.4f} | {row['gap_percent']:.2f}% | "
-              f"{row['instances_per_s']:.0f} |")
+        print(
+            f"| {row['mode']} | {row['trajectories']} | {row['mean_cost']:.4f} | {row['gap_percent']:.2f}% | "
+            f"{row['instances_per_s']:.0f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -29,10 +29,18 @@ from typing import NamedTuple
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ALGOS = ["reinforce", "pomo", "grpo", "p3o", "ppo"]
 SCALES = {
-    "paper": {"envs": ["tsp50", "tsp100", "cvrp50", "cvrp100"], "matched_envs": ["tsp100", "cvrp100"], "epochs": 100,
-              "flags": []},
-    "cpu": {"envs": ["tsp20", "cvrp20"], "matched_envs": ["tsp20", "cvrp20"], "epochs": 5,
-            "flags": ["--n-layers", "3", "--train-size", "5120", "--val-size", "1000", "--test-size", "1000"]},
+    "paper": {
+        "envs": ["tsp50", "tsp100", "cvrp50", "cvrp100"],
+        "matched_envs": ["tsp100", "cvrp100"],
+        "epochs": 100,
+        "flags": [],
+    },
+    "cpu": {
+        "envs": ["tsp20", "cvrp20"],
+        "matched_envs": ["tsp20", "cvrp20"],
+        "epochs": 5,
+        "flags": ["--n-layers", "3", "--train-size", "5120", "--val-size", "1000", "--test-size", "1000"],
+    },
 }
 SEEDS = [42, 123]
 MATCHED_FACTOR = 8  # GRPO's gradient updates per batch over POMO's and REINFORCE's
@@ -48,9 +56,17 @@ class Run(NamedTuple):
 
 def grid(scale: str):
     spec = SCALES[scale]
-    runs = [Run(algo, env, seed, spec["epochs"], "epoch-matched") for env in spec["envs"] for algo in ALGOS for seed in SEEDS]
-    runs += [Run(algo, env, 42, MATCHED_FACTOR * spec["epochs"], "update-matched")
-             for env in spec["matched_envs"] for algo in ("pomo", "reinforce")]
+    runs = [
+        Run(algo, env, seed, spec["epochs"], "epoch-matched")
+        for env in spec["envs"]
+        for algo in ALGOS
+        for seed in SEEDS
+    ]
+    runs += [
+        Run(algo, env, 42, MATCHED_FACTOR * spec["epochs"], "update-matched")
+        for env in spec["matched_envs"]
+        for algo in ("pomo", "reinforce")
+    ]
     return runs
 
 
@@ -90,8 +106,19 @@ def command(root: str, run: Run, scale: str, rl4co: bool = False):
     flags = list(SCALES[scale]["flags"]) + (["--rl4co"] if rl4co else [])
     if run.algo == "reinforce" and scale == "cpu":
         flags += ["--bl-eval-size", "1000"]
-    return [sys.executable, os.path.join(ROOT, f"{run.algo}.py"), "--env", run.env, "--seed", str(run.seed),
-            "--epochs", str(run.epochs), "--run-dir", run_dir(root, run), *flags]
+    return [
+        sys.executable,
+        os.path.join(ROOT, f"{run.algo}.py"),
+        "--env",
+        run.env,
+        "--seed",
+        str(run.seed),
+        "--epochs",
+        str(run.epochs),
+        "--run-dir",
+        run_dir(root, run),
+        *flags,
+    ]
 
 
 def main():
@@ -102,8 +129,9 @@ def main():
     parser.add_argument("--dry-run", action="store_true", help="print what would run and stop")
     parser.add_argument("--rl4co", action="store_true", help="run every script with --rl4co (the paper's RL4CO setup)")
     opts = parser.parse_args()
-    root = opts.root or os.path.join("runs", ("grid" if opts.scale == "paper" else f"grid_{opts.scale}")
-                                     + ("_rl4co" if opts.rl4co else ""))
+    root = opts.root or os.path.join(
+        "runs", ("grid" if opts.scale == "paper" else f"grid_{opts.scale}") + ("_rl4co" if opts.rl4co else "")
+    )
     runs = select(grid(opts.scale), opts.only)
     for index, run in enumerate(runs, 1):
         cmd = command(root, run, opts.scale, opts.rl4co)
@@ -115,8 +143,10 @@ def main():
         if not opts.dry_run:
             finished = subprocess.run(cmd, cwd=ROOT)
             if finished.returncode != 0:
-                raise SystemExit(f"error: {label} exited with status {finished.returncode}; rerun the same command to "
-                                 "resume it (finished runs are skipped)")
+                raise SystemExit(
+                    f"error: {label} exited with status {finished.returncode}; rerun the same command to "
+                    "resume it (finished runs are skipped)"
+                )
 
 
 if __name__ == "__main__":

@@ -37,8 +37,16 @@ def sampled_and_updated_log_likelihoods(script: str, run_dir: str, *flags: str) 
     def key(instance, actions, b, m):
         return instance["locs"][b].cpu().numpy().tobytes(), tuple(actions[b, m].tolist())
 
-    def recording_decode(self, instance, cache, decode_type="sample", num_traj=1, multistart=False,
-                         temperature=1.0, need_log_likelihood=True):
+    def recording_decode(
+        self,
+        instance,
+        cache,
+        decode_type="sample",
+        num_traj=1,
+        multistart=False,
+        temperature=1.0,
+        need_log_likelihood=True,
+    ):
         # The sampler's own step-by-step log-likelihood, even where the script did not ask for it:
         # computing it draws no random numbers, so the actions are the ones the script gets.
         out = decode(self, instance, cache, decode_type, num_traj, multistart, temperature, True)
@@ -82,12 +90,28 @@ def main():
     with tempfile.TemporaryDirectory() as run_dir:
         # One batch of the paper's config (6 layers, batch 256, 4 minibatches, K = 2; T = 2 in epoch 0).
         records = sampled_and_updated_log_likelihoods(
-            opts.script, run_dir, "--env", opts.env, "--train-size", "256", "--epochs", "1", "--val-size", "16",
-            "--test-size", "16", "--device", "cpu", *opts.flags.split())
+            opts.script,
+            run_dir,
+            "--env",
+            opts.env,
+            "--train-size",
+            "256",
+            "--epochs",
+            "1",
+            "--val-size",
+            "16",
+            "--test-size",
+            "16",
+            "--device",
+            "cpu",
+            *opts.flags.split(),
+        )
     gaps = torch.tensor([abs(s - u) for s, updated in records.values() for u in updated])
-    print(f"{opts.script} {opts.env} {opts.flags or '(defaults)'}: {len(records)} trajectories, "
-          f"|log pi_sampler - log pi_update| mean {gaps.mean():.4g}, max {gaps.max():.4g}, "
-          f"share > 0.01: {(gaps > 0.01).float().mean():.3f}")
+    print(
+        f"{opts.script} {opts.env} {opts.flags or '(defaults)'}: {len(records)} trajectories, "
+        f"|log pi_sampler - log pi_update| mean {gaps.mean():.4g}, max {gaps.max():.4g}, "
+        f"share > 0.01: {(gaps > 0.01).float().mean():.3f}"
+    )
 
 
 if __name__ == "__main__":

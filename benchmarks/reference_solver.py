@@ -41,9 +41,14 @@ def solve_cvrp(locs: np.ndarray, demand_units: np.ndarray, capacity: float, time
     import hygese
 
     solver = hygese.Solver(parameters=hygese.AlgorithmParameters(timeLimit=time_limit, seed=seed), verbose=False)
-    data = {"x_coordinates": locs[:, 0], "y_coordinates": locs[:, 1], "demands": demand_units,
-            "vehicle_capacity": int(capacity), "depot": 0,
-            "distance_matrix": np.linalg.norm(locs[:, None] - locs[None], axis=-1)}
+    data = {
+        "x_coordinates": locs[:, 0],
+        "y_coordinates": locs[:, 1],
+        "demands": demand_units,
+        "vehicle_capacity": int(capacity),
+        "depot": 0,
+        "distance_matrix": np.linalg.norm(locs[:, None] - locs[None], axis=-1),
+    }
     solution = solver.solve_cvrp(data, rounding=False)  # the default rounds unit-square distances to 0
     actions = []
     for route in solution.routes:
@@ -72,10 +77,12 @@ def main():
         if cache["env"] != env.name:
             parser.error(f"{opts.out} holds references for {cache['env']}, not {env.name}")
     cache["solver"] = "elkai (LKH)" if env.problem == "tsp" else "hygese (HGS-CVRP)"
-    cache["settings"] = {"runs": opts.runs} if env.problem == "tsp" else {"time_limit": opts.time_limit, "seed": opts.seed}
+    cache["settings"] = (
+        {"runs": opts.runs} if env.problem == "tsp" else {"time_limit": opts.time_limit, "seed": opts.seed}
+    )
     start = time.time()
     for index in range(len(cache["costs"]), opts.size):
-        instance = {k: v[index:index + 1] for k, v in data.items()}
+        instance = {k: v[index : index + 1] for k, v in data.items()}
         locs = instance["locs"][0].double().numpy()
         if env.problem == "tsp":
             actions = solve_tsp(locs, opts.runs)
@@ -89,7 +96,9 @@ def main():
             os.makedirs(os.path.dirname(opts.out) or ".", exist_ok=True)
             with open(opts.out, "w") as f:
                 json.dump(cache, f)
-            print(f"{index + 1}/{opts.size}: mean {np.mean(cache['costs']):.4f} ({time.time() - start:.0f}s)", flush=True)
+            print(
+                f"{index + 1}/{opts.size}: mean {np.mean(cache['costs']):.4f} ({time.time() - start:.0f}s)", flush=True
+            )
 
 
 if __name__ == "__main__":

@@ -34,33 +34,59 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 ORDER = ["grpo", "p3o", "pomo", "reinforce", "ppo"]
 # "Baseline-Free Policy Optimization for NCO", Table 1 (mean, std over 2 seeds, 100 epochs, 10K greedy).
 PAPER_TABLE1 = {
-    "grpo": {"tsp50": (5.81, .00), "tsp100": (8.20, .07), "cvrp50": (10.98, .04), "cvrp100": (16.78, .04)},
-    "p3o": {"tsp50": (5.88, .01), "tsp100": (8.41, .07), "cvrp50": (11.71, .17), "cvrp100": (18.47, .52)},
-    "pomo": {"tsp50": (5.90, .00), "tsp100": (8.48, .01), "cvrp50": (11.23, .04), "cvrp100": (16.91, .02)},
-    "reinforce": {"tsp50": (5.89, .00), "tsp100": (9.79, .00), "cvrp50": (11.25, .00), "cvrp100": (17.15, .01)},
-    "ppo": {"tsp50": (5.90, .00), "tsp100": (8.97, .06), "cvrp50": (11.81, .12), "cvrp100": (19.54, .95)},
+    "grpo": {"tsp50": (5.81, 0.00), "tsp100": (8.20, 0.07), "cvrp50": (10.98, 0.04), "cvrp100": (16.78, 0.04)},
+    "p3o": {"tsp50": (5.88, 0.01), "tsp100": (8.41, 0.07), "cvrp50": (11.71, 0.17), "cvrp100": (18.47, 0.52)},
+    "pomo": {"tsp50": (5.90, 0.00), "tsp100": (8.48, 0.01), "cvrp50": (11.23, 0.04), "cvrp100": (16.91, 0.02)},
+    "reinforce": {"tsp50": (5.89, 0.00), "tsp100": (9.79, 0.00), "cvrp50": (11.25, 0.00), "cvrp100": (17.15, 0.01)},
+    "ppo": {"tsp50": (5.90, 0.00), "tsp100": (8.97, 0.06), "cvrp50": (11.81, 0.12), "cvrp100": (19.54, 0.95)},
 }
 # Table 2 of the paper: (algorithm, epochs) -> test cost.
-PAPER_TABLE2 = {"tsp100": {("pomo", 800): 8.07, ("grpo", 100): 8.20, ("reinforce", 800): 9.79, ("pomo", 100): 8.48,
-                           ("reinforce", 100): 9.79, ("grpo", 12): 11.00},
-                "cvrp100": {("pomo", 800): 16.51, ("grpo", 100): 16.78, ("reinforce", 800): 16.59,
-                            ("pomo", 100): 16.91, ("reinforce", 100): 17.15, ("grpo", 12): 21.09}}
+PAPER_TABLE2 = {
+    "tsp100": {
+        ("pomo", 800): 8.07,
+        ("grpo", 100): 8.20,
+        ("reinforce", 800): 9.79,
+        ("pomo", 100): 8.48,
+        ("reinforce", 100): 9.79,
+        ("grpo", 12): 11.00,
+    },
+    "cvrp100": {
+        ("pomo", 800): 16.51,
+        ("grpo", 100): 16.78,
+        ("reinforce", 800): 16.59,
+        ("pomo", 100): 16.91,
+        ("reinforce", 100): 17.15,
+        ("grpo", 12): 21.09,
+    },
+}
 # Table 3 of the paper (TSP-100): best epoch, test cost.
-PAPER_TABLE3 = {"grpo": ("97-99/100", 8.20), "pomo": ("94-98/100", 8.48), "p3o": ("94-95/100", 8.41),
-                "ppo": ("9-18/100", 8.97), "reinforce": ("0/800", 9.79)}
+PAPER_TABLE3 = {
+    "grpo": ("97-99/100", 8.20),
+    "pomo": ("94-98/100", 8.48),
+    "p3o": ("94-95/100", 8.41),
+    "ppo": ("9-18/100", 8.97),
+    "reinforce": ("0/800", 9.79),
+}
 # Kool et al. 2019, Table 1: near-optimal references and the AM (greedy) on the same 10K test sets.
-LITERATURE = {"tsp20": (3.84, 3.85), "tsp50": (5.70, 5.80), "tsp100": (7.76, 8.12),
-              "cvrp20": (6.14, 6.40), "cvrp50": (10.38, 10.98), "cvrp100": (15.65, 16.80)}
+LITERATURE = {
+    "tsp20": (3.84, 3.85),
+    "tsp50": (5.70, 5.80),
+    "tsp100": (7.76, 8.12),
+    "cvrp20": (6.14, 6.40),
+    "cvrp50": (10.38, 10.98),
+    "cvrp100": (15.65, 16.80),
+}
 
 POMO_FOOTNOTE = (
     "¹ POMO's `test_cost` is the best of its G greedy trajectories from forced starts (with `--augment`, "
     "of 8 transforms x G); every other row, and POMO's single-start row, is one greedy trajectory, and bold "
-    "marks the best of those. The paper's POMO row (one \"greedy\" column for all five "
+    'marks the best of those. The paper\'s POMO row (one "greedy" column for all five '
     "methods) is most likely RL4CO's logged `test/reward`, which for POMO is the *mean* over its G multi-start "
     "greedy trajectories (and over 8 augmentations at RL4CO's default `num_augment=8`), not their best: its "
     "TSP-50 value, 5.90, is worse than a single-trajectory AM's 5.80 (Kool et al.), which a best-of-4 hardly is. "
     "The source does not settle it: it depends on the metrics the paper's RL4CO config logged (README: RL4CO "
-    "behaviour).")
+    "behaviour)."
+)
 
 
 def configuration(runs):
@@ -70,8 +96,10 @@ def configuration(runs):
         return f"Configuration: the textbook defaults (all {len(runs)} runs without --rl4co)."
     if flagged == len(runs):
         return f"Configuration: the paper's RL4CO setup (all {len(runs)} runs with --rl4co; README: RL4CO behaviour)."
-    return (f"Configuration: MIXED, {flagged} of {len(runs)} runs with --rl4co: the tables mix two setups; "
-            "keep each in a root of its own (benchmarks/grid.py --rl4co does).")
+    return (
+        f"Configuration: MIXED, {flagged} of {len(runs)} runs with --rl4co: the tables mix two setups; "
+        "keep each in a root of its own (benchmarks/grid.py --rl4co does)."
+    )
 
 
 def load_runs(root):
@@ -120,32 +148,56 @@ def table1(runs, base_epochs, envs):
                 single[run["algorithm"], run["env"]].append(run["test_cost_single"])
     algos = [a for a in ORDER if any((a, e) in cells for e in envs)]
     # Bold marks the best single greedy trajectory: POMO's best-of-G row takes no part.
-    comparable = {(a, e): single[a, e] if a == "pomo" else costs for (a, e), costs in cells.items()
-                  if a != "pomo" or (a, e) in single}
-    best = {e: min((statistics.mean(comparable[a, e]), a) for a in algos if (a, e) in comparable)[1]
-            for e in envs if any((a, e) in comparable for a in algos)}
+    comparable = {
+        (a, e): single[a, e] if a == "pomo" else costs
+        for (a, e), costs in cells.items()
+        if a != "pomo" or (a, e) in single
+    }
+    best = {
+        e: min((statistics.mean(comparable[a, e]), a) for a in algos if (a, e) in comparable)[1]
+        for e in envs
+        if any((a, e) in comparable for a in algos)
+    }
     augmented = any(r["args"].get("augment") for r in runs if r["algorithm"] == "pomo")
     pomo_label = "pomo (best of 8 transforms x G starts)¹" if augmented else "pomo (best of G starts)¹"
-    lines = [f"### Table 1: test cost at {base_epochs} epochs (mean ± sample std over seeds, greedy; best per column bold)",
-             "", "| method | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
+    lines = [
+        f"### Table 1: test cost at {base_epochs} epochs (mean ± sample std over seeds, greedy; best per column bold)",
+        "",
+        "| method | " + " | ".join(envs) + " |",
+        "|---|" + "---|" * len(envs),
+    ]
     for algo in algos:
-        row = [fmt(cells[algo, e], best.get(e) == algo and algo != "pomo") if (algo, e) in cells else "–"
-               for e in envs]
+        row = [fmt(cells[algo, e], best.get(e) == algo and algo != "pomo") if (algo, e) in cells else "–" for e in envs]
         lines.append(f"| {pomo_label if algo == 'pomo' else algo} | " + " | ".join(row) + " |")
         if algo == "pomo" and any(("pomo", e) in single for e in envs):
-            lines.append("| pomo (single start)¹ | " + " | ".join(
-                fmt(single["pomo", e], best.get(e) == "pomo") if ("pomo", e) in single else "–" for e in envs) + " |")
+            lines.append(
+                "| pomo (single start)¹ | "
+                + " | ".join(
+                    fmt(single["pomo", e], best.get(e) == "pomo") if ("pomo", e) in single else "–" for e in envs
+                )
+                + " |"
+            )
     lit = [e for e in envs if e in LITERATURE]
     if lit:
-        lines.append("| *Concorde / LKH-3 (Kool et al. 2019)* | " + " | ".join(
-            f"{LITERATURE[e][0]:.2f}" if e in LITERATURE else "–" for e in envs) + " |")
-        lines.append("| *AM greedy (Kool et al. 2019)* | " + " | ".join(
-            f"{LITERATURE[e][1]:.2f}" if e in LITERATURE else "–" for e in envs) + " |")
+        lines.append(
+            "| *Concorde / LKH-3 (Kool et al. 2019)* | "
+            + " | ".join(f"{LITERATURE[e][0]:.2f}" if e in LITERATURE else "–" for e in envs)
+            + " |"
+        )
+        lines.append(
+            "| *AM greedy (Kool et al. 2019)* | "
+            + " | ".join(f"{LITERATURE[e][1]:.2f}" if e in LITERATURE else "–" for e in envs)
+            + " |"
+        )
     paper_envs = [e for e in envs if e in PAPER_TABLE1["grpo"]]
     if paper_envs and base_epochs == 100:
-        lines += ["", "Ours beside the paper (paper mean ± std; difference of means, ours - paper):", "",
-                  "| method | " + " | ".join(f"{e} paper | {e} ours - paper" for e in paper_envs) + " |",
-                  "|---|" + "---|---|" * len(paper_envs)]
+        lines += [
+            "",
+            "Ours beside the paper (paper mean ± std; difference of means, ours - paper):",
+            "",
+            "| method | " + " | ".join(f"{e} paper | {e} ours - paper" for e in paper_envs) + " |",
+            "|---|" + "---|---|" * len(paper_envs),
+        ]
         for algo in algos:
             row = []
             for e in paper_envs:
@@ -177,19 +229,29 @@ def table2(runs, base_epochs, cells):
     for run in runs:
         if run["epochs"] == matched:
             long[run["algorithm"], run["env"]].append(run["test_cost"])
-    lines = ["### Table 2: gradient-update-matched (test cost; GRPO at low budget: validation cost from its log)", "",
-             "| updates | method | epochs | " + " | ".join(matched_envs) + " |",
-             "|---|---|---|" + "---|" * len(matched_envs)]
+    lines = [
+        "### Table 2: gradient-update-matched (test cost; GRPO at low budget: validation cost from its log)",
+        "",
+        "| updates | method | epochs | " + " | ".join(matched_envs) + " |",
+        "|---|---|---|" + "---|" * len(matched_envs),
+    ]
     show = lambda values: fmt(values) if values else "–"  # noqa: E731
     for algo, epochs, source in [("pomo", matched, long), ("grpo", base_epochs, cells), ("reinforce", matched, long)]:
-        lines.append(f"| ~{8}x | {algo} | {epochs} | " + " | ".join(show(source.get((algo, e))) for e in matched_envs) + " |")
+        lines.append(
+            f"| ~{8}x | {algo} | {epochs} | " + " | ".join(show(source.get((algo, e))) for e in matched_envs) + " |"
+        )
     for algo in ("pomo", "reinforce"):
-        lines.append(f"| ~1x | {algo} | {base_epochs} | " + " | ".join(show(cells.get((algo, e))) for e in matched_envs) + " |")
+        lines.append(
+            f"| ~1x | {algo} | {base_epochs} | " + " | ".join(show(cells.get((algo, e))) for e in matched_envs) + " |"
+        )
     lines_note = "POMO's rows are the best of its G starts (Table 1's footnote); the others one greedy trajectory."
     row = []
     for e in matched_envs:
-        pomo_updates = [r["gradient_updates"] for r in runs if r["algorithm"] == "pomo" and r["env"] == e
-                        and r["epochs"] == base_epochs]
+        pomo_updates = [
+            r["gradient_updates"]
+            for r in runs
+            if r["algorithm"] == "pomo" and r["env"] == e and r["epochs"] == base_epochs
+        ]
         grpo_runs = [r for r in runs if r["algorithm"] == "grpo" and r["env"] == e and r["epochs"] == base_epochs]
         if not pomo_updates or not grpo_runs:
             row.append("–")
@@ -199,41 +261,60 @@ def table2(runs, base_epochs, cells):
             points = curves(run["path"])
             picks.append(matched_epoch(points["updates"], [s for s, _ in points["epoch"]], target))
         epochs = sorted({p[1] for p in picks})
-        row.append(f"{fmt([p[0] for p in picks])} (val, epoch {'/'.join(str(x) for x in epochs)}, "
-                   f"{int(statistics.mean(p[2] for p in picks))} updates)")
+        row.append(
+            f"{fmt([p[0] for p in picks])} (val, epoch {'/'.join(str(x) for x in epochs)}, "
+            f"{int(statistics.mean(p[2] for p in picks))} updates)"
+        )
     lines.append("| ~1x | grpo | matched | " + " | ".join(row) + " |")
     lines += ["", lines_note]
     paper = [e for e in matched_envs if e in PAPER_TABLE2]
     if paper and base_epochs == 100:
-        lines += ["", "The paper's Table 2: " + "; ".join(
-            f"{e}: " + ", ".join(f"{a} {ep} ep. {v:.2f}" for (a, ep), v in PAPER_TABLE2[e].items()) for e in paper)]
+        lines += [
+            "",
+            "The paper's Table 2: "
+            + "; ".join(
+                f"{e}: " + ", ".join(f"{a} {ep} ep. {v:.2f}" for (a, ep), v in PAPER_TABLE2[e].items()) for e in paper
+            ),
+        ]
     return lines
 
 
 def table3(runs, envs):
-    lines = ["### Table 3: epoch of the best checkpoint (range over seeds) and its test cost", "",
-             "| env | method | best epoch | test cost |", "|---|---|---|---|"]
+    lines = [
+        "### Table 3: epoch of the best checkpoint (range over seeds) and its test cost",
+        "",
+        "| env | method | best epoch | test cost |",
+        "|---|---|---|---|",
+    ]
     groups = defaultdict(list)
     for run in runs:
         groups[run["env"], run["algorithm"], run["epochs"]].append(run)
-    for (env, algo, epochs), group in sorted(groups.items(), key=lambda g: (env_key(g[0][0]), ORDER.index(g[0][1])
-                                                                           if g[0][1] in ORDER else 9, g[0][2])):
+    for (env, algo, epochs), group in sorted(
+        groups.items(), key=lambda g: (env_key(g[0][0]), ORDER.index(g[0][1]) if g[0][1] in ORDER else 9, g[0][2])
+    ):
         best = sorted(r["best_epoch"] for r in group)
         span = f"{best[0]}" if best[0] == best[-1] else f"{best[0]}-{best[-1]}"
         lines.append(f"| {env} | {algo} | {span}/{epochs} | {fmt([r['test_cost'] for r in group])} |")
     if "tsp100" in envs:
-        lines += ["", "The paper's Table 3 (TSP-100): " + "; ".join(
-            f"{a} {e} ({c:.2f})" for a, (e, c) in PAPER_TABLE3.items())]
+        lines += [
+            "",
+            "The paper's Table 3 (TSP-100): " + "; ".join(f"{a} {e} ({c:.2f})" for a, (e, c) in PAPER_TABLE3.items()),
+        ]
     return lines
 
 
 def table4(runs, envs):
     """Best validation cost reached within a share of the shortest method's training time."""
-    lines = ["### Table 4: validation cost against wall-clock training time (best val cost reached by then, "
-             "mean over seeds)", "", "Times are the runs' own (`charts/wall_time_s`); they compare only runs "
-             "made on the same hardware, one at a time.", "",
-             "| env | method | epochs | training minutes | by 1/4 | by 1/2 | by all of the shortest method's time |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "### Table 4: validation cost against wall-clock training time (best val cost reached by then, "
+        "mean over seeds)",
+        "",
+        "Times are the runs' own (`charts/wall_time_s`); they compare only runs "
+        "made on the same hardware, one at a time.",
+        "",
+        "| env | method | epochs | training minutes | by 1/4 | by 1/2 | by all of the shortest method's time |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for env in envs:
         groups = defaultdict(list)
         for run in runs:
@@ -244,8 +325,9 @@ def table4(runs, envs):
         if not groups:
             continue
         shortest = min(statistics.mean(s[-1][0] for s in group) for group in groups.values())
-        for (algo, epochs), group in sorted(groups.items(), key=lambda g: (ORDER.index(g[0][0]) if g[0][0] in ORDER
-                                                                           else 9, g[0][1])):
+        for (algo, epochs), group in sorted(
+            groups.items(), key=lambda g: (ORDER.index(g[0][0]) if g[0][0] in ORDER else 9, g[0][1])
+        ):
             cells = []
             for share in (0.25, 0.5, 1.0):
                 reached = [min((c for h, c in s if h <= share * shortest), default=None) for s in group]
@@ -258,13 +340,16 @@ def table4(runs, envs):
 def figures(runs, out_dir, envs):
     try:
         import matplotlib
+
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
         import numpy as np
     except ImportError:
         return ["(Figures skipped: `pip install matplotlib` to draw them.)"]
-    lines, colors = [], {"grpo": "tab:red", "p3o": "tab:orange", "pomo": "tab:blue", "reinforce": "tab:purple",
-                         "ppo": "tab:green"}
+    lines, colors = (
+        [],
+        {"grpo": "tab:red", "p3o": "tab:orange", "pomo": "tab:blue", "reinforce": "tab:purple", "ppo": "tab:green"},
+    )
     names = {"epoch": "epoch", "updates": "gradient updates", "time": "hours of training"}
     for axis, figure in (("epoch", "fig1"), ("updates", "fig2"), ("time", "fig3")):
         for env in envs:
@@ -273,7 +358,9 @@ def figures(runs, out_dir, envs):
             for run in runs:
                 if run["env"] == env:
                     groups[run["algorithm"], run["epochs"]].append(curves(run["path"])[axis])
-            for (algo, epochs), series in sorted(groups.items(), key=lambda g: (ORDER.index(g[0][0]) if g[0][0] in ORDER else 9, g[0][1])):
+            for (algo, epochs), series in sorted(
+                groups.items(), key=lambda g: (ORDER.index(g[0][0]) if g[0][0] in ORDER else 9, g[0][1])
+            ):
                 length = min(len(s) for s in series)
                 if length == 0:
                     continue
@@ -281,8 +368,13 @@ def figures(runs, out_dir, envs):
                 x = np.array([[p[0] for p in s[:length]] for s in series], dtype=float).mean(0)
                 y = np.array([[p[1] for p in s[:length]] for s in series])
                 mean, std = y.mean(0), y.std(0)
-                ax.plot(x, mean, label=f"{algo} ({epochs} ep.)", color=colors.get(algo),
-                        linestyle="-" if epochs == min(r["epochs"] for r in runs) else "--")
+                ax.plot(
+                    x,
+                    mean,
+                    label=f"{algo} ({epochs} ep.)",
+                    color=colors.get(algo),
+                    linestyle="-" if epochs == min(r["epochs"] for r in runs) else "--",
+                )
                 ax.fill_between(x, mean - std, mean + std, color=colors.get(algo), alpha=0.2)
             ax.set_xlabel(names[axis])
             ax.set_ylabel("validation cost (greedy)")
@@ -309,9 +401,24 @@ def main():
     base_epochs = min(r["epochs"] for r in runs)
     envs = sorted({r["env"] for r in runs}, key=env_key)
     lines1, cells = table1(runs, base_epochs, envs)
-    text = [f"# Report: {len(runs)} runs in {opts.root}", "", configuration(runs), "", *lines1, "",
-            *table2(runs, base_epochs, cells), "", *table3(runs, envs), "", *table4(runs, envs), "", "### Figures", "",
-            *figures(runs, out_dir, envs), ""]
+    text = [
+        f"# Report: {len(runs)} runs in {opts.root}",
+        "",
+        configuration(runs),
+        "",
+        *lines1,
+        "",
+        *table2(runs, base_epochs, cells),
+        "",
+        *table3(runs, envs),
+        "",
+        *table4(runs, envs),
+        "",
+        "### Figures",
+        "",
+        *figures(runs, out_dir, envs),
+        "",
+    ]
     with open(os.path.join(out_dir, "report.md"), "w") as f:
         f.write("\n".join(text))
     print(f"wrote {os.path.join(out_dir, 'report.md')} ({len(runs)} runs)")

@@ -37,7 +37,7 @@ def main():
         cache = policy.encode(instance)
         t1 = time.perf_counter()
         with torch.no_grad():
-            actions = policy.decode(instance, cache.detach(), need_log_likelihood=False).actions
+            actions = policy.sample(instance, cache=cache.detach(), need_log_likelihood=False).actions
         t2 = time.perf_counter()
         log_likelihood = policy.score(instance, actions, cache=cache).log_likelihood
         t3 = time.perf_counter()
@@ -48,13 +48,15 @@ def main():
         optimizer.step()
         t4 = time.perf_counter()
         with torch.no_grad():
-            tour_cost(env, instance, frozen.greedy(instance, need_log_likelihood=False).actions)
+            tour_cost(env, instance, frozen.greedy(instance).actions)
         t5 = time.perf_counter()
         if repeat > 0:  # the first batch warms up the allocator and kernels
             for key, value in zip(parts, [t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t5 - t0]):
                 parts[key].append(value)
-    print(f"{env.name}, batch {opts.batch_size}, {opts.n_layers} layers, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads; median of {opts.repeats} batches:")
+    print(
+        f"{env.name}, batch {opts.batch_size}, {opts.n_layers} layers, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads; median of {opts.repeats} batches:"
+    )
     for key, values in parts.items():
         print(f"  {key:14s} {statistics.median(values):.3f} s")
     data = kool_dataset(env, "test", opts.eval_size)

@@ -38,13 +38,37 @@ def median_after_warmup(values, warmup):
 
 def time_script(algo, env_name, opts, run_dir):
     """(median ms per batch, peak memory MB) of `algo.py` on env_name."""
-    flags = ["--env", env_name, "--batch-size", str(opts.batch_size), "--train-size", str(opts.batch_size * opts.batches),
-             "--epochs", "1", "--val-size", "16", "--test-size", "16", "--n-layers", str(opts.n_layers),
-             "--run-dir", run_dir, "--device", opts.device, "--dtype", opts.dtype] + (["--compile"] if opts.compile else [])
+    flags = [
+        "--env",
+        env_name,
+        "--batch-size",
+        str(opts.batch_size),
+        "--train-size",
+        str(opts.batch_size * opts.batches),
+        "--epochs",
+        "1",
+        "--val-size",
+        "16",
+        "--test-size",
+        "16",
+        "--n-layers",
+        str(opts.n_layers),
+        "--run-dir",
+        run_dir,
+        "--device",
+        opts.device,
+        "--dtype",
+        opts.dtype,
+    ] + (["--compile"] if opts.compile else [])
     if algo == "reinforce":
         flags += ["--bl-warmup-epochs", "0", "--bl-eval-size", "256"]
-    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, f"{algo}.py"), *flags], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, os.path.join(ROOT, f"{algo}.py"), *flags],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     output = proc.stdout.read()
     _, status, usage = os.wait4(proc.pid, 0)
     if status != 0:
@@ -99,20 +123,31 @@ def main():
     parser.add_argument("--compile", action="store_true")
     opts = parser.parse_args()
     device = torch.device(opts.device)
-    machine = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
-               "torch": torch.__version__, "threads": torch.get_num_threads(), "dtype": opts.dtype,
-               "compile": opts.compile, "batch_size": opts.batch_size, "n_layers": opts.n_layers,
-               "load_avg_1min": round(os.getloadavg()[0], 2)}
+    machine = {
+        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "dtype": opts.dtype,
+        "compile": opts.compile,
+        "batch_size": opts.batch_size,
+        "n_layers": opts.n_layers,
+        "load_avg_1min": round(os.getloadavg()[0], 2),
+    }
     for env_name in opts.envs:
         eval_rate, encoder_ms = time_eval_and_encoder(env_name, opts, device)
         for algo in opts.algos:
             with tempfile.TemporaryDirectory() as run_dir:
                 batch_ms, peak_mb = time_script(algo, env_name, opts, run_dir)
-            row = {"algo": algo, "env": env_name, "ms_per_batch": round(batch_ms, 1),
-                   "train_instances_per_s": round(1000 * opts.batch_size / batch_ms, 1),
-                   "gradient_updates_per_s": round(1000 * UPDATES_PER_BATCH[algo] / batch_ms, 2),
-                   "greedy_eval_instances_per_s": round(eval_rate, 1), "peak_memory_mb": round(peak_mb),
-                   **machine}
+            row = {
+                "algo": algo,
+                "env": env_name,
+                "ms_per_batch": round(batch_ms, 1),
+                "train_instances_per_s": round(1000 * opts.batch_size / batch_ms, 1),
+                "gradient_updates_per_s": round(1000 * UPDATES_PER_BATCH[algo] / batch_ms, 2),
+                "greedy_eval_instances_per_s": round(eval_rate, 1),
+                "peak_memory_mb": round(peak_mb),
+                **machine,
+            }
             if algo == "reinforce":
                 row["encoder_fwd_bwd_ms"] = round(encoder_ms, 1)
                 row["share_outside_encoder"] = round(1 - encoder_ms / batch_ms, 3)

@@ -43,15 +43,29 @@ import time
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from common import AttentionModel, evaluate, generate, kool_dataset, make_env
+from common import AttentionModel, evaluate, generate, make_env
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def ours(algo, env_name, opts):
     """Per-batch seconds of our `algo.py`, after warm-up."""
-    flags = ["--env", env_name, "--batch-size", str(opts.batch_size), "--epochs", "1", "--val-size", "16",
-             "--test-size", "16", "--train-size", str(opts.batch_size * opts.batches), "--device", "cpu"]
+    flags = [
+        "--env",
+        env_name,
+        "--batch-size",
+        str(opts.batch_size),
+        "--epochs",
+        "1",
+        "--val-size",
+        "16",
+        "--test-size",
+        "16",
+        "--train-size",
+        str(opts.batch_size * opts.batches),
+        "--device",
+        "cpu",
+    ]
     if algo == "reinforce":
         flags += ["--bl-warmup-epochs", "0", "--bl-eval-size", "256"]
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -66,7 +80,7 @@ def ours(algo, env_name, opts):
                 signal.signal(s, handler)
         events = EventAccumulator(glob.glob(os.path.join(run_dir, "*"))[0])
         events.Reload()
-        return [e.value / 1000 for e in events.Scalars("charts/batch_time_ms")][opts.warmup:]
+        return [e.value / 1000 for e in events.Scalars("charts/batch_time_ms")][opts.warmup :]
 
 
 def rl4co_env_for(env_name):
@@ -89,18 +103,39 @@ def rl4co_model(algo, env_name, opts):
     from rl4co.models import POMO, PPO, AttentionModel as RL4COAttentionModel, AttentionModelPolicy
 
     rl4co_env = rl4co_env_for(env_name)
-    policy = AttentionModelPolicy(env_name=rl4co_env.name, embed_dim=128, num_encoder_layers=6, num_heads=8,
-                                  normalization="batch", feedforward_hidden=512)
-    data = dict(batch_size=opts.batch_size, val_batch_size=opts.batch_size, train_data_size=opts.batch_size * opts.batches,
-                val_data_size=256, test_data_size=256, optimizer_kwargs={"lr": 1e-4})
+    policy = AttentionModelPolicy(
+        env_name=rl4co_env.name,
+        embed_dim=128,
+        num_encoder_layers=6,
+        num_heads=8,
+        normalization="batch",
+        feedforward_hidden=512,
+    )
+    data = dict(
+        batch_size=opts.batch_size,
+        val_batch_size=opts.batch_size,
+        train_data_size=opts.batch_size * opts.batches,
+        val_data_size=256,
+        test_data_size=256,
+        optimizer_kwargs={"lr": 1e-4},
+    )
     if algo == "reinforce":
         # Warm-up baseline as in the paper; its greedy pass is timed on its own below (theirs()).
         model = RL4COAttentionModel(rl4co_env, policy, baseline="rollout", **data)
     elif algo == "pomo":
         model = POMO(rl4co_env, policy, num_starts=4, **data)
     else:
-        model = PPO(rl4co_env, policy, clip_range=0.2, ppo_epochs=2, mini_batch_size=0.25, vf_lambda=0.5,
-                    entropy_lambda=0.0, max_grad_norm=1.0, **data)
+        model = PPO(
+            rl4co_env,
+            policy,
+            clip_range=0.2,
+            ppo_epochs=2,
+            mini_batch_size=0.25,
+            vf_lambda=0.5,
+            entropy_lambda=0.0,
+            max_grad_norm=1.0,
+            **data,
+        )
     return model, rl4co_env
 
 
@@ -120,13 +155,23 @@ def theirs(algo, env_name, opts):
 
     model, rl4co_env = rl4co_model(algo, env_name, opts)
     timer = BatchTimer()
-    trainer = L.Trainer(max_epochs=1, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
-                        limit_val_batches=0, callbacks=[timer], precision="32-true",
-                        gradient_clip_val=None if algo == "ppo" else 1.0)
+    trainer = L.Trainer(
+        max_epochs=1,
+        accelerator="cpu",
+        devices=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        limit_val_batches=0,
+        callbacks=[timer],
+        precision="32-true",
+        gradient_clip_val=None if algo == "ppo" else 1.0,
+    )
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         trainer.fit(model)
-    times = timer.times[opts.warmup:]
+    times = timer.times[opts.warmup :]
     if algo == "reinforce":
         # After its warm-up epoch RL4CO runs the frozen policy greedily over the epoch's data before
         # training on it (wrap_dataset) and reads the baseline from there: time that pass per batch.
@@ -146,10 +191,12 @@ def rl4co_policy_like(policy: AttentionModel, rl4co_env):
 
     theirs = AttentionModelPolicy(env_name=rl4co_env.name, num_encoder_layers=len(policy.encoder.layers))
     ours = policy.state_dict()
-    mapped = {"decoder.context_embedding.project_context.weight": ours["project_step.weight"],
-              "decoder.pointer.project_out.weight": ours["project_out.weight"],
-              "decoder.project_node_embeddings.weight": ours["project_nodes.weight"],
-              "decoder.project_fixed_context.weight": ours["project_graph.weight"]}
+    mapped = {
+        "decoder.context_embedding.project_context.weight": ours["project_step.weight"],
+        "decoder.pointer.project_out.weight": ours["project_out.weight"],
+        "decoder.project_node_embeddings.weight": ours["project_nodes.weight"],
+        "decoder.project_fixed_context.weight": ours["project_graph.weight"],
+    }
     if "placeholder" in ours:
         mapped["decoder.context_embedding.W_placeholder"] = ours["placeholder"]
     for name in ("weight", "bias"):
@@ -181,15 +228,18 @@ def greedy_rates(env_name, opts, eval_batch_size):
     policy = AttentionModel(env).eval()
     rl4co_env = rl4co_env_for(env_name)
     their_policy = rl4co_policy_like(policy, rl4co_env)
-    batches = [rl4co_env.reset(rl4co_env.generator(batch_size=[eval_batch_size]))
-               for _ in range(-(-opts.eval_size // eval_batch_size))]
+    batches = [
+        rl4co_env.reset(rl4co_env.generator(batch_size=[eval_batch_size]))
+        for _ in range(-(-opts.eval_size // eval_batch_size))
+    ]
     data = as_our_instances(batches)  # the same instances
     num_instances = data["locs"].shape[0]
 
     def theirs_pass():
         with torch.inference_mode():
-            return torch.cat([-their_policy(td.clone(), rl4co_env, phase="test", decode_type="greedy")["reward"]
-                              for td in batches])
+            return torch.cat(
+                [-their_policy(td.clone(), rl4co_env, phase="test", decode_type="greedy")["reward"] for td in batches]
+            )
 
     evaluate(policy, {k: v[:eval_batch_size] for k, v in data.items()}, eval_batch_size)  # warm-up
     with torch.inference_mode():
@@ -216,20 +266,27 @@ def encoder_seconds(env_name, opts):
         start = time.perf_counter()
         policy.encode(instance).nodes.square().mean().backward()
         times.append(time.perf_counter() - start)
-    return statistics.median(times[opts.warmup:])
+    return statistics.median(times[opts.warmup :])
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", nargs="+", default=["tsp50", "cvrp50"])
-    parser.add_argument("--algos", nargs="*", default=["reinforce", "pomo", "ppo"], choices=["reinforce", "pomo", "ppo"])
+    parser.add_argument(
+        "--algos", nargs="*", default=["reinforce", "pomo", "ppo"], choices=["reinforce", "pomo", "ppo"]
+    )
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--batches", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--eval-size", type=int, default=2048)
-    parser.add_argument("--eval-batch-sizes", type=int, nargs="*", default=[128, 256, 1024],
-                        help="greedy evaluation batch sizes; none: skip the greedy comparison")
+    parser.add_argument(
+        "--eval-batch-sizes",
+        type=int,
+        nargs="*",
+        default=[128, 256, 1024],
+        help="greedy evaluation batch sizes; none: skip the greedy comparison",
+    )
     opts = parser.parse_args()
     machine = {"torch": torch.__version__, "threads": torch.get_num_threads(), "batch_size": opts.batch_size}
     for env_name in opts.envs:
@@ -241,25 +298,51 @@ def main():
                 if algo != "grpo":
                     their_times += theirs(algo, env_name, opts)
             results[algo] = statistics.median(our_times)
-            row = {"env": env_name, "algo": algo, "ours_s_per_batch": round(results[algo], 3), **machine,
-                   "load_avg_1min": round(os.getloadavg()[0], 2)}
+            row = {
+                "env": env_name,
+                "algo": algo,
+                "ours_s_per_batch": round(results[algo], 3),
+                **machine,
+                "load_avg_1min": round(os.getloadavg()[0], 2),
+            }
             if their_times:
                 theirs_s = statistics.median(their_times)
-                row.update(rl4co_s_per_batch=round(theirs_s, 3), speedup_ours_over_rl4co=round(theirs_s / results[algo], 2))
+                row.update(
+                    rl4co_s_per_batch=round(theirs_s, 3), speedup_ours_over_rl4co=round(theirs_s / results[algo], 2)
+                )
             if algo == "grpo" and "reinforce" in results:
                 row["grpo_over_our_reinforce"] = round(results["grpo"] / results["reinforce"], 2)
             print(json.dumps(row), flush=True)
         if "reinforce" in results:
             encoder = encoder_seconds(env_name, opts)
-            print(json.dumps({"env": env_name, "our_reinforce_s_per_batch": round(results["reinforce"], 3),
-                              "encoder_fwd_bwd_s": round(encoder, 3),
-                              "share_outside_encoder": round(1 - encoder / results["reinforce"], 3)}), flush=True)
+            print(
+                json.dumps(
+                    {
+                        "env": env_name,
+                        "our_reinforce_s_per_batch": round(results["reinforce"], 3),
+                        "encoder_fwd_bwd_s": round(encoder, 3),
+                        "share_outside_encoder": round(1 - encoder / results["reinforce"], 3),
+                    }
+                ),
+                flush=True,
+            )
         for eval_batch_size in opts.eval_batch_sizes:
             our_rate, their_rate, same = greedy_rates(env_name, opts, eval_batch_size)
-            print(json.dumps({"env": env_name, "algo": "greedy_eval", "eval_batch_size": eval_batch_size,
-                              "ours_instances_per_s": round(our_rate, 1), "rl4co_instances_per_s": round(their_rate, 1),
-                              "speedup_ours_over_rl4co": round(our_rate / their_rate, 2),
-                              "share_of_equal_tour_costs": round(same, 3), **machine}), flush=True)
+            print(
+                json.dumps(
+                    {
+                        "env": env_name,
+                        "algo": "greedy_eval",
+                        "eval_batch_size": eval_batch_size,
+                        "ours_instances_per_s": round(our_rate, 1),
+                        "rl4co_instances_per_s": round(their_rate, 1),
+                        "speedup_ours_over_rl4co": round(our_rate / their_rate, 2),
+                        "share_of_equal_tour_costs": round(same, 3),
+                        **machine,
+                    }
+                ),
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

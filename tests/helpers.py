@@ -11,19 +11,63 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # A tiny model and tiny epochs: each run takes seconds on a 2-core CPU.
-TINY = ["--n-layers", "2", "--embed-dim", "32", "--n-heads", "4", "--batch-size", "64",
-        "--train-size", "200", "--epochs", "2", "--val-size", "64", "--test-size", "64", "--eval-batch-size", "64"]
-SHARED_TB_KEYS = {"charts/cost", "charts/gradient_updates", "charts/instances", "charts/temperature",
-                  "charts/learning_rate", "charts/SPS", "losses/policy_loss", "losses/grad_norm",
-                  "losses/advantage_std", "val/cost", "val/cost_vs_updates", "test/cost"}
-RESULT_KEYS = {"env", "algorithm", "seed", "best_epoch", "best_val_cost", "test_cost", "gradient_updates",
-               "instances", "wall_time_s", "args"}
+TINY = [
+    "--n-layers",
+    "2",
+    "--embed-dim",
+    "32",
+    "--n-heads",
+    "4",
+    "--batch-size",
+    "64",
+    "--train-size",
+    "200",
+    "--epochs",
+    "2",
+    "--val-size",
+    "64",
+    "--test-size",
+    "64",
+    "--eval-batch-size",
+    "64",
+]
+SHARED_TB_KEYS = {
+    "charts/cost",
+    "charts/gradient_updates",
+    "charts/instances",
+    "charts/temperature",
+    "charts/learning_rate",
+    "charts/SPS",
+    "losses/policy_loss",
+    "losses/grad_norm",
+    "losses/advantage_std",
+    "val/cost",
+    "val/cost_vs_updates",
+    "test/cost",
+}
+RESULT_KEYS = {
+    "env",
+    "algorithm",
+    "seed",
+    "best_epoch",
+    "best_val_cost",
+    "test_cost",
+    "gradient_updates",
+    "instances",
+    "wall_time_s",
+    "args",
+}
 
 
 def run_script(script, run_dir, *flags, check=True):
     """Run `python <script> --run-dir run_dir flags...`; return (completed process, run folder or None)."""
-    proc = subprocess.run([sys.executable, os.path.join(ROOT, script), "--run-dir", str(run_dir), *flags],
-                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, os.path.join(ROOT, script), "--run-dir", str(run_dir), *flags],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     if check:
         assert proc.returncode == 0, proc.stdout + proc.stderr
     runs = sorted(glob.glob(os.path.join(str(run_dir), "*")))

@@ -12,7 +12,7 @@ import common
 from benchmarks import ratio_check
 from common import AttentionModel, generate, make_env, tour_cost
 from grpo import grpo_advantage, grpo_loss, temperature_at
-from helpers import RESULT_KEYS, ROOT, SHARED_TB_KEYS, TINY, exit_in_process, read_run, run_in_process, run_script
+from helpers import RESULT_KEYS, ROOT, SHARED_TB_KEYS, TINY, exit_in_process, read_run, run_in_process
 from p3o import p3o_advantage, p3o_loss
 from pomo import pomo_loss
 from ppo import Critic, ppo_advantage, ppo_loss
@@ -30,12 +30,25 @@ def shared_args_block(script):
 
 def test_shared_args_blocks_are_identical():
     reference = shared_args_block("reinforce.py")
-    for name in ("--env", "seed", "epochs", "train_size", "batch_size", "lr:", "val_size", "test_size", "n_layers",
-                 "n_heads", "embed_dim", "dtype", "device", "run_dir"):
+    for name in (
+        "--env",
+        "seed",
+        "epochs",
+        "train_size",
+        "batch_size",
+        "lr:",
+        "val_size",
+        "test_size",
+        "n_layers",
+        "n_heads",
+        "embed_dim",
+        "dtype",
+        "device",
+        "run_dir",
+    ):
         assert name.strip("-") in reference
     for script in SCRIPTS[1:]:
         assert shared_args_block(script) == reference, f"{script}'s shared Args block differs from reinforce.py's"
-
 
 
 # What stays in every script on purpose (a reader sees it in the file), word for word: (first line,
@@ -65,7 +78,7 @@ def shared_block(script, first, last):
     assert start is not None, f"{script}: no line with {first!r}"
     end = next((i for i in range(start, len(lines)) if last in lines[i]), None)
     assert end is not None, f"{script}: no line with {last!r} after {first!r}"
-    return re.sub(r",([)\]])", r"\1", re.sub(r"\s+", "", "".join(lines[start:end + 1])))
+    return re.sub(r",([)\]])", r"\1", re.sub(r"\s+", "", "".join(lines[start : end + 1])))
 
 
 @pytest.mark.parametrize("first, last", SHARED_BLOCKS)
@@ -74,7 +87,9 @@ def test_deliberately_duplicated_blocks_are_identical(first, last):
     for script in SCRIPTS[1:]:
         assert shared_block(script, first, last) == reference, f"{script} differs from reinforce.py in {first!r}"
 
+
 # -- advantages ---------------------------------------------------------------------------------
+
 
 def test_pomo_shared_baseline():
     cost = torch.tensor([[1.0, 2.0, 3.0, 6.0], [5.0, 5.0, 5.0, 5.0]])
@@ -115,6 +130,7 @@ def test_temperature_schedule():
 
 
 # -- clipped losses on hand-made ratios ---------------------------------------------------------
+
 
 def test_grpo_loss_clipping():
     old = torch.zeros(1, 3)
@@ -162,14 +178,16 @@ def test_ppo_loss_parts():
     value, cost = torch.tensor([3.0, 5.0]), torch.tensor([3.5, 8.0])
     entropy = torch.ones(2, 4)
     loss, policy_loss, value_loss, approx_kl, clipfrac = ppo_loss(
-        log_likelihood, torch.zeros(2), advantage, value, cost, entropy, 0.2, 0.5, 0.01)
+        log_likelihood, torch.zeros(2), advantage, value, cost, entropy, 0.2, 0.5, 0.01
+    )
     assert policy_loss.item() == pytest.approx(-(1.2 - 1.0) / 2)
-    assert value_loss.item() == pytest.approx((0.5 * 0.5 ** 2 + (3.0 - 0.5)) / 2)  # Huber, delta 1
+    assert value_loss.item() == pytest.approx((0.5 * 0.5**2 + (3.0 - 0.5)) / 2)  # Huber, delta 1
     assert loss.item() == pytest.approx(policy_loss.item() + 0.5 * value_loss.item() - 0.01)
     assert clipfrac.item() == 0.5
 
 
 # -- batch norm and the ratio -------------------------------------------------------------------
+
 
 def test_minibatch_composition_changes_batch_norm_log_likelihoods():
     """Why the scripts score old log-probs per minibatch: under batch norm in train mode the
@@ -193,8 +211,9 @@ def test_minibatch_composition_changes_batch_norm_log_likelihoods():
 def test_ratio_is_exactly_one_without_parameter_change(tmp_path, script, normalization):
     # With lr 0 the parameters never move, so every update sees ratio 1 if and only if the old
     # log-likelihoods were scored exactly as the update scores the new ones.
-    _, run_path = run_in_process(script, tmp_path, "--env", "tsp10", *TINY, "--epochs", "1", "--lr", "0",
-                                 "--normalization", normalization)
+    _, run_path = run_in_process(
+        script, tmp_path, "--env", "tsp10", *TINY, "--epochs", "1", "--lr", "0", "--normalization", normalization
+    )
     _, scalars, _, _ = read_run(run_path)
     assert all(v == 0.0 for _, v in scalars["losses/approx_kl"])
     assert all(v == 0.0 for _, v in scalars["losses/clipfrac"])
@@ -203,9 +222,30 @@ def test_ratio_is_exactly_one_without_parameter_change(tmp_path, script, normali
 def sampled_and_updated_log_likelihoods(tmp_path, script, *flags):
     # Batch norm, 6 layers; GRPO and P3O sample at T = 2 in epoch 0, PPO at T = 1.
     records = ratio_check.sampled_and_updated_log_likelihoods(
-        script, str(tmp_path), "--env", "tsp20", "--n-layers", "6", "--embed-dim", "32", "--n-heads", "4",
-        "--batch-size", "64", "--train-size", "64", "--epochs", "1", "--val-size", "16", "--test-size", "16",
-        "--normalization", "batch", *flags)
+        script,
+        str(tmp_path),
+        "--env",
+        "tsp20",
+        "--n-layers",
+        "6",
+        "--embed-dim",
+        "32",
+        "--n-heads",
+        "4",
+        "--batch-size",
+        "64",
+        "--train-size",
+        "64",
+        "--epochs",
+        "1",
+        "--val-size",
+        "16",
+        "--test-size",
+        "16",
+        "--normalization",
+        "batch",
+        *flags,
+    )
     assert len(records) >= 64  # every trajectory of the batch was sampled and updated on
     return records
 
@@ -231,6 +271,7 @@ def test_rl4co_samples_the_full_batch_under_other_statistics(tmp_path, script):
 
 # -- one real update lowers the loss it optimises -----------------------------------------------
 
+
 def loss_before_and_after_one_update(algorithm):
     env = make_env("tsp10")
     inst = generate(env, 64, "cpu", torch.Generator().manual_seed(0))
@@ -253,8 +294,17 @@ def loss_before_and_after_one_update(algorithm):
             return grpo_loss(out.log_likelihood, old, grpo_advantage(cost, 1e-4), 0.2)[0]
         if algorithm == "p3o":
             return p3o_loss(out.log_likelihood, old, p3o_advantage(cost), 0.2)[0]
-        return ppo_loss(out.log_likelihood[:, 0], old[:, 0], ppo_advantage(cost[:, 0], old_value), critic(inst),
-                        cost[:, 0], out.entropy[:, 0], 0.2, 0.5, 0.0)[0]
+        return ppo_loss(
+            out.log_likelihood[:, 0],
+            old[:, 0],
+            ppo_advantage(cost[:, 0], old_value),
+            critic(inst),
+            cost[:, 0],
+            out.entropy[:, 0],
+            0.2,
+            0.5,
+            0.0,
+        )[0]
 
     before = loss_now()
     optimizer.zero_grad()
@@ -271,10 +321,13 @@ def test_one_update_lowers_the_loss(algorithm):
 
 # -- subprocess runs of every script ------------------------------------------------------------
 
-EXTRA_TB_KEYS = {"reinforce.py": {"losses/entropy"}, "pomo.py": {"val/cost_single", "test/cost_single"},
-                 "grpo.py": {"losses/approx_kl", "losses/clipfrac", "losses/entropy"},
-                 "p3o.py": {"losses/approx_kl", "losses/clipfrac", "losses/entropy"},
-                 "ppo.py": {"losses/approx_kl", "losses/clipfrac", "losses/entropy", "losses/value_loss"}}
+EXTRA_TB_KEYS = {
+    "reinforce.py": {"losses/entropy"},
+    "pomo.py": {"val/cost_single", "test/cost_single"},
+    "grpo.py": {"losses/approx_kl", "losses/clipfrac", "losses/entropy"},
+    "p3o.py": {"losses/approx_kl", "losses/clipfrac", "losses/entropy"},
+    "ppo.py": {"losses/approx_kl", "losses/clipfrac", "losses/entropy", "losses/value_loss"},
+}
 UPDATES_PER_BATCH = {"reinforce.py": 1, "pomo.py": 1, "grpo.py": 8, "p3o.py": 8, "ppo.py": 8}
 
 
@@ -303,20 +356,39 @@ def test_smoke_run(tmp_path, script, env):
 @pytest.mark.parametrize("script", SCRIPTS[1:])
 def test_short_training_beats_a_random_policy(tmp_path, script):
     # A random tsp10 tour is about 5.2 long, the optimum about 2.87.
-    flags = ["--env", "tsp10", "--n-layers", "2", "--embed-dim", "64", "--batch-size", "128", "--train-size", "1280",
-             "--epochs", "2", "--val-size", "500", "--test-size", "500"]
+    flags = [
+        "--env",
+        "tsp10",
+        "--n-layers",
+        "2",
+        "--embed-dim",
+        "64",
+        "--batch-size",
+        "128",
+        "--train-size",
+        "1280",
+        "--epochs",
+        "2",
+        "--val-size",
+        "500",
+        "--test-size",
+        "500",
+    ]
     _, run_path = run_in_process(script, tmp_path, *flags)
     result, _, _, _ = read_run(run_path)
     assert result["test_cost"] < 3.6, result["test_cost"]
 
 
-@pytest.mark.parametrize("script, flags, message", [
-    ("grpo.py", ["--minibatch-fraction", "0.3"], "--minibatch-fraction 0.3 is invalid"),
-    ("p3o.py", ["--minibatch-fraction", "0.125", "--batch-size", "100"], "divides the batch size"),
-    ("ppo.py", ["--minibatch-fraction", "0"], "--minibatch-fraction 0.0 is invalid"),
-    ("grpo.py", ["--train-size", "258"], "last batch (here 2)"),
-    ("pomo.py", ["--num-starts", "1"], "--num-starts 1 is invalid"),
-])
+@pytest.mark.parametrize(
+    "script, flags, message",
+    [
+        ("grpo.py", ["--minibatch-fraction", "0.3"], "--minibatch-fraction 0.3 is invalid"),
+        ("p3o.py", ["--minibatch-fraction", "0.125", "--batch-size", "100"], "divides the batch size"),
+        ("ppo.py", ["--minibatch-fraction", "0"], "--minibatch-fraction 0.0 is invalid"),
+        ("grpo.py", ["--train-size", "258"], "last batch (here 2)"),
+        ("pomo.py", ["--num-starts", "1"], "--num-starts 1 is invalid"),
+    ],
+)
 def test_impossible_settings_fail_before_any_work(tmp_path, script, flags, message):
     code, stderr = exit_in_process(script, "--run-dir", str(tmp_path), "--env", "tsp10", *flags)
     assert code == 2 and message in stderr, stderr
@@ -334,14 +406,19 @@ def test_pomo_with_every_node_as_a_start(tmp_path, env):
 
 # -- --rl4co: the paper's RL4CO configuration ---------------------------------------------------
 
+
 def test_pomo_rl4co_takes_rl4cos_pomo_defaults_and_the_papers_four_starts(tmp_path):
     from benchmarks.evaluate import load_policy
 
     _, run_path = run_in_process("pomo.py", tmp_path, "--env", "tsp10", *TINY, "--rl4co")
     result, _, best, _ = read_run(run_path)
     args = result["args"]
-    assert (args["normalization"], args["graph_context"], args["augment"], args["num_starts"]) == ("instance", False,
-                                                                                                    True, 4)
+    assert (args["normalization"], args["graph_context"], args["augment"], args["num_starts"]) == (
+        "instance",
+        False,
+        True,
+        4,
+    )
     assert not any(name.startswith("project_graph") for name in best["model"])  # no graph context in the query
     policy = load_policy(os.path.join(run_path, "best.pt"), "cpu")
     test_set = common.kool_dataset(make_env("tsp10"), "test", 64)
@@ -355,8 +432,8 @@ def test_ppo_rl4co_critic_starts_from_the_actors_encoder(tmp_path):
     result, _, _, last = read_run(run_path)
     args = result["args"]
     assert args["max_grad_norm"] == 0.5 and args["reuse_train_set"] and args["rl4co_minibatch_advantage"]
-    actor = {k[len("encoder."):]: v for k, v in last["model"].items() if k.startswith("encoder.")}
-    critic = {k[len("encoder."):]: v for k, v in last["critic"].items() if k.startswith("encoder.")}
+    actor = {k[len("encoder.") :]: v for k, v in last["model"].items() if k.startswith("encoder.")}
+    critic = {k[len("encoder.") :]: v for k, v in last["critic"].items() if k.startswith("encoder.")}
     weights = [k for k in actor if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
     assert weights and all(torch.equal(actor[k], critic[k]) for k in weights)  # lr 0: still the copy
     _, default_path = run_in_process("ppo.py", tmp_path / "d", "--env", "tsp10", *TINY, "--epochs", "1", "--lr", "0")

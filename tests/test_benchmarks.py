@@ -71,9 +71,25 @@ def test_evaluate_script_on_a_checkpoint(tmp_path):
     _, run_path = run_in_process("pomo.py", tmp_path, "--env", "tsp10", *TINY)
     reference = tmp_path / "ref.json"
     reference.write_text(json.dumps({"costs": [1.0] * 64}))
-    proc = subprocess.run([sys.executable, "-m", "benchmarks.evaluate", os.path.join(run_path, "best.pt"), "--test-size",
-                           "64", "--num-samples", "4", "--reference", str(reference), "--json"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "benchmarks.evaluate",
+            os.path.join(run_path, "best.pt"),
+            "--test-size",
+            "64",
+            "--num-samples",
+            "4",
+            "--reference",
+            str(reference),
+            "--json",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     rows = [json.loads(line) for line in proc.stdout.splitlines()]
     assert [r["mode"] for r in rows] == ["greedy", "multistart", "aug", "aug_multistart", "sample"]
@@ -87,12 +103,17 @@ def test_evaluate_script_on_a_checkpoint(tmp_path):
 
 # -- the grid ---------------------------------------------------------------------------------
 
+
 def test_grid_composition_and_filters():
     runs = grid_module.grid("paper")
     assert len(runs) == 44
     assert sum(r.table == "epoch-matched" and r.epochs == 100 for r in runs) == 40
     assert {(r.algo, r.env, r.epochs) for r in runs if r.table == "update-matched"} == {
-        ("pomo", "tsp100", 800), ("reinforce", "tsp100", 800), ("pomo", "cvrp100", 800), ("reinforce", "cvrp100", 800)}
+        ("pomo", "tsp100", 800),
+        ("reinforce", "tsp100", 800),
+        ("pomo", "cvrp100", 800),
+        ("reinforce", "cvrp100", 800),
+    }
     assert len(grid_module.select(runs, ["algo=grpo,pomo", "env=tsp100"])) == 5  # 2 + 2 seeds, POMO 800
     assert {r.env for r in grid_module.grid("cpu")} == {"tsp20", "cvrp20"}
     with pytest.raises(SystemExit, match="--only 'colour=red' is invalid"):
@@ -112,23 +133,59 @@ def test_grid_skips_finished_runs_and_resumes_interrupted_ones(tmp_path):
     assert grid_module.command(root, cut, "cpu")[2:4] == ["--resume", interrupted]
     fresh = grid_module.command(root, new, "cpu")
     assert fresh[1].endswith(f"{new.algo}.py") and ["--run-dir", grid_module.run_dir(root, new)] == fresh[-10:-8]
-    proc = subprocess.run([sys.executable, "-m", "benchmarks.grid", "--scale", "cpu", "--root", root, "--dry-run",
-                           "--only", "env=tsp20", "algo=reinforce"], cwd=ROOT, capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "benchmarks.grid",
+            "--scale",
+            "cpu",
+            "--root",
+            root,
+            "--dry-run",
+            "--only",
+            "env=tsp20",
+            "algo=reinforce",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     lines = proc.stdout.splitlines()
-    assert len(lines) == 3 and "done, skipped" in lines[0] and "--resume" in lines[1] and "--seed 42 --epochs 40" in lines[2]
+    assert (
+        len(lines) == 3
+        and "done, skipped" in lines[0]
+        and "--resume" in lines[1]
+        and "--seed 42 --epochs 40" in lines[2]
+    )
 
 
 # -- the report -------------------------------------------------------------------------------
 
-def fake_run(root, algo, env, seed, epochs, test_cost, best_epoch, updates_per_epoch, val, seconds_per_epoch=3600.0,
-             **result):
+
+def fake_run(
+    root, algo, env, seed, epochs, test_cost, best_epoch, updates_per_epoch, val, seconds_per_epoch=3600.0, **result
+):
     path = os.path.join(root, f"{env}__{algo}__s{seed}__e{epochs}", f"{env}__{algo}__{seed}__1")
     os.makedirs(path)
     args = {"epochs": epochs, "rl4co": result.pop("rl4co", False)}
     with open(os.path.join(path, "result.json"), "w") as f:
-        json.dump({"env": env, "algorithm": algo, "seed": seed, "best_epoch": best_epoch, "best_val_cost": min(val),
-                   "test_cost": test_cost, "gradient_updates": updates_per_epoch * epochs, "instances": 1,
-                   "wall_time_s": 1.0, "args": args, **result}, f)
+        json.dump(
+            {
+                "env": env,
+                "algorithm": algo,
+                "seed": seed,
+                "best_epoch": best_epoch,
+                "best_val_cost": min(val),
+                "test_cost": test_cost,
+                "gradient_updates": updates_per_epoch * epochs,
+                "instances": 1,
+                "wall_time_s": 1.0,
+                "args": args,
+                **result,
+            },
+            f,
+        )
     writer = SummaryWriter(path)
     for epoch, cost in enumerate(val):
         writer.add_scalar("val/cost", cost, epoch)
@@ -157,7 +214,10 @@ def test_report_tables_hold_the_numbers_put_in(tmp_path, monkeypatch):
     assert "| ~8x | pomo | 32 | 4.050 (1 seed) |" in report
     # POMO made 40 updates in 4 epochs; GRPO's log is closest at 80 updates (epoch 0): 5.0 and 5.2.
     assert "| ~1x | grpo | matched | 5.100 ± 0.141 (val, epoch 0, 80 updates) |" in report
-    assert "| tsp20 | grpo | 2-3/4 | 4.100 ± 0.141 |" in report and "| tsp20 | reinforce | 0/4 | 5.500 (1 seed) |" in report
+    assert (
+        "| tsp20 | grpo | 2-3/4 | 4.100 ± 0.141 |" in report
+        and "| tsp20 | reinforce | 0/4 | 5.500 (1 seed) |" in report
+    )
     # Table 4: POMO's 4 epochs took 2 h, the shortest; GRPO (1 h per epoch) had finished 0, 1 and 2 epochs by
     # 0.5, 1 and 2 h: no value yet, then the best of epoch 0 (mean of 5.0 and 5.2), then of epochs 0-1.
     assert "| tsp20 | pomo | 4 | 120.0 | 6.100 | 5.050 | 4.700 |" in report
@@ -183,8 +243,24 @@ def test_grid_rl4co_passes_the_flag_and_keeps_a_root_of_its_own(tmp_path):
     run = grid_module.grid("cpu")[0]
     assert "--rl4co" in grid_module.command(str(tmp_path), run, "cpu", rl4co=True)
     assert "--rl4co" not in grid_module.command(str(tmp_path), run, "cpu")
-    proc = subprocess.run([sys.executable, "-m", "benchmarks.grid", "--scale", "cpu", "--rl4co", "--dry-run",
-                           "--only", "env=tsp20", "algo=grpo", "seed=42"], cwd=ROOT, capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "benchmarks.grid",
+            "--scale",
+            "cpu",
+            "--rl4co",
+            "--dry-run",
+            "--only",
+            "env=tsp20",
+            "algo=grpo",
+            "seed=42",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     assert "--run-dir runs/grid_cpu_rl4co/" in proc.stdout and "--rl4co" in proc.stdout
 
 
@@ -193,14 +269,32 @@ def test_reference_solver_writes_a_cache_the_evaluator_reads(tmp_path, env, pack
     pytest.importorskip(package)  # optional packages, not requirements
     out = str(tmp_path / "ref.json")
     for size in (3, 5):  # the second call extends the cache
-        proc = subprocess.run([sys.executable, "-m", "benchmarks.reference_solver", "--env", env, "--size", str(size),
-                               "--out", out, "--time-limit", "0.2"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "benchmarks.reference_solver",
+                "--env",
+                env,
+                "--size",
+                str(size),
+                "--out",
+                out,
+                "--time-limit",
+                "0.2",
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert proc.returncode == 0, proc.stderr
     with open(out) as f:
         costs = json.load(f)["costs"]
     assert len(costs) == 5
     # Near-optimal: no worse than the greedy of an untrained policy, and a sane tour length.
     from common import kool_dataset
+
     data = kool_dataset(make_env(env), "test", 5)
     torch.manual_seed(0)
     policy = AttentionModel(make_env(env), embed_dim=32, n_layers=1, n_heads=4).eval()
@@ -248,7 +342,22 @@ def test_compare_runs_tabulates_each_epochs_validation_and_training_cost(tmp_pat
     rows = epoch_curves(run_path)
     assert [r[0] for r in rows] == [0, 1] and [r[3] for r in rows] == [4, 8]  # epochs, updates by their end
     assert min(r[1] for r in rows) == pytest.approx(result["best_val_cost"])
-    proc = subprocess.run([sys.executable, "-m", "benchmarks.compare_runs", run_path, run_path, "--labels", "a", "b",
-                           "--out", str(tmp_path / "out")], cwd=ROOT, capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "benchmarks.compare_runs",
+            run_path,
+            run_path,
+            "--labels",
+            "a",
+            "b",
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     table = open(tmp_path / "out" / "curves.md").read()
     assert proc.returncode == 0 and f"| 1 | {rows[1][1]:.3f} ({rows[1][2]:.2f}) | {rows[1][1]:.3f}" in table

@@ -6,8 +6,22 @@ import numpy as np
 import pytest
 import torch
 
-from common import (AttentionModel, check_tours, cvrp_capacity, evaluate, generate, gumbel_max_sample, init_state,
-                    kool_dataset, make_env, mean_over_decisions, resolve_device, save_atomic, step_state, tour_cost)
+from common import (
+    AttentionModel,
+    check_tours,
+    cvrp_capacity,
+    evaluate,
+    generate,
+    gumbel_max_sample,
+    init_state,
+    kool_dataset,
+    make_env,
+    mean_over_decisions,
+    resolve_device,
+    save_atomic,
+    step_state,
+    tour_cost,
+)
 
 
 def small_policy(env, **kwargs):
@@ -22,10 +36,20 @@ def batch(name, size=16, seed=0):
 
 # -- envs and generators -------------------------------------------------------------------------
 
-@pytest.mark.parametrize("name, problem, num_loc, capacity", [
-    ("tsp10", "tsp", 10, None), ("tsp200", "tsp", 200, None), ("cvrp10", "cvrp", 10, 20.0),
-    ("cvrp20", "cvrp", 20, 30.0), ("cvrp50", "cvrp", 50, 40.0), ("cvrp100", "cvrp", 100, 50.0),
-    ("cvrp200", "cvrp", 200, 80.0), ("CVRP15", "cvrp", 15, 30.0)])
+
+@pytest.mark.parametrize(
+    "name, problem, num_loc, capacity",
+    [
+        ("tsp10", "tsp", 10, None),
+        ("tsp200", "tsp", 200, None),
+        ("cvrp10", "cvrp", 10, 20.0),
+        ("cvrp20", "cvrp", 20, 30.0),
+        ("cvrp50", "cvrp", 50, 40.0),
+        ("cvrp100", "cvrp", 100, 50.0),
+        ("cvrp200", "cvrp", 200, 80.0),
+        ("CVRP15", "cvrp", 15, 30.0),
+    ],
+)
 def test_make_env(name, problem, num_loc, capacity):
     env = make_env(name)
     assert (env.problem, env.num_loc, env.capacity) == (problem, num_loc, capacity)
@@ -83,6 +107,7 @@ def test_kool_datasets_match_numpy_legacy_draws():
 
 # -- dynamics, costs, validity -------------------------------------------------------------------
 
+
 def random_rollout(env, inst, num_traj=3, seed=0):
     """Uniformly random feasible actions, with the dynamics alone (no model)."""
     gen = torch.Generator().manual_seed(seed)
@@ -125,8 +150,10 @@ def test_tsp_cost_on_a_square():
 
 def test_cvrp_cost_counts_every_depot_return():
     env = make_env("cvrp2")  # capacity 20
-    inst = {"locs": torch.tensor([[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]]),
-            "demand": torch.tensor([[0.0, 9.0, 9.0]]) / env.capacity}
+    inst = {
+        "locs": torch.tensor([[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]]),
+        "demand": torch.tensor([[0.0, 9.0, 9.0]]) / env.capacity,
+    }
     actions = torch.tensor([[[1, 0, 2, 0], [1, 2, 0, 0], [2, 1, 0, 0]]])
     assert torch.allclose(tour_cost(env, inst, actions), torch.tensor([[4.0, 2 + math.sqrt(2), 2 + math.sqrt(2)]]))
     check_tours(env, inst, actions)
@@ -167,6 +194,7 @@ def test_capacity_mask_and_refill():
 
 # -- the Attention Model ------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("name", ["tsp10", "cvrp10"])
 @pytest.mark.parametrize("num_traj, multistart, temperature", [(1, False, 1.0), (4, False, 2.0), (5, True, 1.0)])
 @pytest.mark.parametrize("normalization", ["batch", "instance"])
@@ -200,10 +228,10 @@ def test_decoding_step_matches_the_textbook_attention_model(name, graph_context)
         state = init_state(env, inst, 3)
         for t in range(actions.shape[-1] - 1):
             at_start = torch.full_like(state.done, t == 0)  # (B, 3)
-            expected = policy.textbook_log_probs(policy.encoder(inst), state.first, state.last, state.used, at_start,
-                                                 state.feasible)
-            got = policy.log_probs(policy.encode(inst), state.first, state.last, state.used, at_start,
-                                   state.feasible)
+            expected = policy.textbook_log_probs(
+                policy.encoder(inst), state.first, state.last, state.used, at_start, state.feasible
+            )
+            got = policy.log_probs(policy.encode(inst), state.first, state.last, state.used, at_start, state.feasible)
             assert torch.equal(got.isinf(), expected.isinf())
             finite = expected.isfinite()
             assert torch.allclose(got[finite], expected[finite], atol=1e-5), t
@@ -211,19 +239,20 @@ def test_decoding_step_matches_the_textbook_attention_model(name, graph_context)
 
 
 @pytest.mark.parametrize("name", ["tsp10", "cvrp10"])
-@pytest.mark.parametrize("decode_type, num_traj, multistart, temperature",
-                         [("greedy", 1, False, 1.0), ("greedy", 4, True, 1.0), ("sample", 4, False, 1.0),
-                          ("sample", 3, True, 2.0)])
-def test_decoding_without_log_likelihood_takes_the_same_actions(name, decode_type, num_traj, multistart,
-                                                                temperature):
+@pytest.mark.parametrize(
+    "decode_type, num_traj, multistart, temperature",
+    [("greedy", 1, False, 1.0), ("greedy", 4, True, 1.0), ("sample", 4, False, 1.0), ("sample", 3, True, 2.0)],
+)
+def test_decoding_without_log_likelihood_takes_the_same_actions(name, decode_type, num_traj, multistart, temperature):
     env, inst = batch(name, 8)
     policy = small_policy(env)
     with torch.no_grad():
         torch.manual_seed(3)
         full = policy.decode(inst, policy.encode(inst), decode_type, num_traj, multistart, temperature)
         torch.manual_seed(3)
-        lean = policy.decode(inst, policy.encode(inst), decode_type, num_traj, multistart, temperature,
-                             need_log_likelihood=False)
+        lean = policy.decode(
+            inst, policy.encode(inst), decode_type, num_traj, multistart, temperature, need_log_likelihood=False
+        )
     assert torch.equal(lean.actions, full.actions)
     assert lean.log_likelihood is None and lean.entropy is None
     assert full.log_likelihood.shape == (8, num_traj)

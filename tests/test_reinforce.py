@@ -7,9 +7,8 @@ import torch
 
 import common
 from common import AttentionModel, generate, make_env
-from helpers import RESULT_KEYS, SHARED_TB_KEYS, TINY, read_run, run_in_process, run_script
-from reinforce import (Args, RolloutBaseline, exponential_baseline, one_sided_paired_ttest, reinforce_loss,
-                       warmup_alpha)
+from helpers import RESULT_KEYS, SHARED_TB_KEYS, TINY, read_run, run_in_process
+from reinforce import Args, RolloutBaseline, exponential_baseline, one_sided_paired_ttest, reinforce_loss, warmup_alpha
 
 
 def test_reinforce_loss_on_hand_made_numbers():
@@ -63,6 +62,7 @@ def test_rollout_baseline_warmup_rollout_and_replacement():
     with torch.no_grad():
         greedy = policy.eval().greedy(inst).actions
     from common import tour_cost
+
     assert torch.allclose(rollout, tour_cost(env, inst, greedy)[:, 0])
     # An identical policy is not significantly better: the baseline stays.
     info = baseline.epoch_callback(policy)
@@ -95,8 +95,26 @@ def test_smoke_run_writes_checkpoints_result_and_tensorboard(tmp_path, env):
 @pytest.mark.slow
 def test_short_training_beats_a_random_policy(tmp_path):
     # A random tsp10 tour is about 10 * 0.52 = 5.2 long; the optimum is about 2.87.
-    flags = ["--env", "tsp10", "--n-layers", "2", "--embed-dim", "64", "--batch-size", "128", "--train-size", "2560",
-             "--epochs", "2", "--val-size", "500", "--test-size", "500", "--bl-eval-size", "500"]
+    flags = [
+        "--env",
+        "tsp10",
+        "--n-layers",
+        "2",
+        "--embed-dim",
+        "64",
+        "--batch-size",
+        "128",
+        "--train-size",
+        "2560",
+        "--epochs",
+        "2",
+        "--val-size",
+        "500",
+        "--test-size",
+        "500",
+        "--bl-eval-size",
+        "500",
+    ]
     _, run_path = run_in_process("reinforce.py", tmp_path, *flags)
     result, scalars, _, _ = read_run(run_path)
     assert result["test_cost"] < 3.6
@@ -106,8 +124,18 @@ def test_short_training_beats_a_random_policy(tmp_path):
 
 def test_rl4co_eval_mode_freezes_batch_norm_statistics_after_epoch_0(tmp_path):
     def last_checkpoint(epochs, *flags):
-        _, run_path = run_in_process("reinforce.py", tmp_path / f"{epochs}{''.join(flags)}", "--env", "tsp10", *TINY,
-                                 "--bl-eval-size", "64", "--epochs", str(epochs), *flags)
+        _, run_path = run_in_process(
+            "reinforce.py",
+            tmp_path / f"{epochs}{''.join(flags)}",
+            "--env",
+            "tsp10",
+            *TINY,
+            "--bl-eval-size",
+            "64",
+            "--epochs",
+            str(epochs),
+            *flags,
+        )
         return read_run(run_path)[3]["model"]
 
     one, two = last_checkpoint(1, "--rl4co"), last_checkpoint(2, "--rl4co")  # --rl4co sets --rl4co-eval-mode

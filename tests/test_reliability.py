@@ -17,8 +17,28 @@ from helpers import ROOT, TINY, exit_in_process, read_run, run_in_process, run_s
 
 SCRIPTS = ["reinforce.py", "pomo.py", "grpo.py", "p3o.py", "ppo.py"]
 # 3 epochs of 10 batches: long enough for a signal sent after epoch 0 to land inside the run.
-RESUME_FLAGS = ["--env", "tsp10", "--n-layers", "1", "--embed-dim", "16", "--n-heads", "4", "--batch-size", "16",
-                "--train-size", "160", "--epochs", "3", "--val-size", "32", "--test-size", "32", "--eval-batch-size", "32"]
+RESUME_FLAGS = [
+    "--env",
+    "tsp10",
+    "--n-layers",
+    "1",
+    "--embed-dim",
+    "16",
+    "--n-heads",
+    "4",
+    "--batch-size",
+    "16",
+    "--train-size",
+    "160",
+    "--epochs",
+    "3",
+    "--val-size",
+    "32",
+    "--test-size",
+    "32",
+    "--eval-batch-size",
+    "32",
+]
 
 
 def extra(script):
@@ -33,9 +53,14 @@ def costs(run_path):
 
 def start_and_stop_after_epoch_0(script, run_dir, how):
     """Start a run, send `how` once it has printed epoch 0, wait; return (process, run folder)."""
-    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, script), "--run-dir", str(run_dir), *RESUME_FLAGS,
-                             *extra(script)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = subprocess.Popen(
+        [sys.executable, os.path.join(ROOT, script), "--run-dir", str(run_dir), *RESUME_FLAGS, *extra(script)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
     lines = []
     for line in proc.stdout:
         lines.append(line)
@@ -140,6 +165,7 @@ def test_a_failing_save_keeps_the_old_file_and_no_temporary(tmp_path):
 
 # -- numerics -----------------------------------------------------------------------------------
 
+
 def poison_scores(monkeypatch, every):
     """Make every `every`-th call of the parallel scorer return NaN log-likelihoods."""
     original, calls = common.AttentionModel.score, [0]
@@ -182,6 +208,7 @@ def test_fp16_overflow_is_not_a_failure(tmp_path):
 
 # -- the GPU's default precision (fp16 autocast + GradScaler), run on the CPU ----------------------
 
+
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_fp16_with_a_grad_scaler_on_the_cpu(tmp_path, monkeypatch, script):
     monkeypatch.setenv("CPU_AUTOCAST_FOR_TESTS", "1")
@@ -214,12 +241,15 @@ def test_non_finite_losses_under_fp16_with_rl4cos_scaled_clipping(tmp_path, monk
     # --rl4co clips the loss-scaled gradients, then unscales: a NaN loss must still be a counted skip.
     monkeypatch.setenv("CPU_AUTOCAST_FOR_TESTS", "1")
     poison_scores(monkeypatch, every=3)
-    _, run_path = run_in_process(script, tmp_path, "--env", "tsp10", *TINY, "--device", "cpu", "--dtype", "fp16",
-                                 "--rl4co")
+    _, run_path = run_in_process(
+        script, tmp_path, "--env", "tsp10", *TINY, "--device", "cpu", "--dtype", "fp16", "--rl4co"
+    )
     result, _, _, _ = read_run(run_path)
     assert result["skipped_updates"] > 0 and result["args"]["rl4co_clip_scaled_gradients"]
-    assert result["gradient_updates"] + result["skipped_updates"] + result["scaler_skips"] == \
-        result["args"]["total_gradient_updates"]
+    assert (
+        result["gradient_updates"] + result["skipped_updates"] + result["scaler_skips"]
+        == result["args"]["total_gradient_updates"]
+    )
 
 
 class InfiniteGradient(torch.autograd.Function):
@@ -253,6 +283,7 @@ def test_a_collapsed_fp16_loss_scale_stops_the_run(tmp_path, monkeypatch):
 
 # -- determinism --------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("script", ["grpo.py"])
 def test_same_seed_same_result(tmp_path, script):
     first = costs(run_in_process(script, tmp_path / "a", "--env", "cvrp10", *TINY, *extra(script))[1])
@@ -264,11 +295,14 @@ def test_same_seed_same_result(tmp_path, script):
 
 # -- bad input ----------------------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def finished_runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("finished")
-    return {script: run_in_process(script, base / script, "--env", "tsp10", *TINY, *extra(script))[1]
-            for script in ("reinforce.py", "grpo.py")}
+    return {
+        script: run_in_process(script, base / script, "--env", "tsp10", *TINY, *extra(script))[1]
+        for script in ("reinforce.py", "grpo.py")
+    }
 
 
 SHARED_CASES = [
@@ -292,13 +326,27 @@ CASES = [
     ("p3o.py", ["--temp-anneal-fraction", "2"], "--temp-anneal-fraction 2.0 is invalid: expected a number in [0, 1]"),
     ("ppo.py", ["--vf-coef", "-1"], "--vf-coef -1.0 is invalid: expected a number >= 0"),
     ("pomo.py", ["--num-starts", "20"], "--num-starts 20 is invalid for tsp10: expected 2..10"),
-    ("grpo.py", ["--resume", "RESUME:reinforce.py"], "is a run of reinforce.py, not grpo.py: resume it with that script"),
-    ("reinforce.py", ["--resume", "RESUME:reinforce.py", "--env", "cvrp10"],
-     "--env cvrp10 does not match the run in --resume"),
-    ("reinforce.py", ["--resume", "RESUME:reinforce.py", "--embed-dim", "64"],
-     "--embed-dim 64 does not match the run in --resume"),
+    (
+        "grpo.py",
+        ["--resume", "RESUME:reinforce.py"],
+        "is a run of reinforce.py, not grpo.py: resume it with that script",
+    ),
+    (
+        "reinforce.py",
+        ["--resume", "RESUME:reinforce.py", "--env", "cvrp10"],
+        "--env cvrp10 does not match the run in --resume",
+    ),
+    (
+        "reinforce.py",
+        ["--resume", "RESUME:reinforce.py", "--embed-dim", "64"],
+        "--embed-dim 64 does not match the run in --resume",
+    ),
     ("grpo.py", ["--resume", "RESUME:grpo.py", "--n-layers", "6"], "--n-layers 6 does not match the run in --resume"),
-    ("grpo.py", ["--resume", "RESUME:grpo.py", "--train-size", "400"], "--train-size 400 does not match the run in --resume"),
+    (
+        "grpo.py",
+        ["--resume", "RESUME:grpo.py", "--train-size", "400"],
+        "--train-size 400 does not match the run in --resume",
+    ),
     ("grpo.py", ["--resume", "no/such/run"], "--resume no/such/run: cannot read no/such/run/last.pt"),
 ]
 
@@ -324,21 +372,30 @@ def test_shared_bad_input_in_every_script(tmp_path, script):
 
 
 def test_bad_input_gets_one_line_and_status_2(tmp_path, finished_runs):
-    cases = [(script, [finished_runs[f[len("RESUME:"):]] if f.startswith("RESUME:") else f for f in flags], message)
-             for script, flags, message in CASES if not ("cuda" in flags and torch.cuda.is_available())]
+    cases = [
+        (script, [finished_runs[f[len("RESUME:") :]] if f.startswith("RESUME:") else f for f in flags], message)
+        for script, flags, message in CASES
+        if not ("cuda" in flags and torch.cuda.is_available())
+    ]
     check_bad_inputs(tmp_path, cases)
 
 
 def check_bad_inputs_in_subprocesses(tmp_path, cases):
     """Run each (script, flags, message) as its own subprocess, a few at a time (each one mostly
     imports torch), and check: exit status 2, the message, one line, no run folder."""
+
     def run(index, script, flags, message):
         run_dir = tmp_path / str(index)
         run_dir.mkdir()
         env_flags = [] if "--resume" in flags or "--env" in flags else ["--env", "tsp10"]
         dir_flags = [] if "--run-dir" in flags else ["--run-dir", str(run_dir)]
-        proc = subprocess.run([sys.executable, script, *dir_flags, *env_flags, *flags], cwd=ROOT,
-                              capture_output=True, text=True, timeout=120)
+        proc = subprocess.run(
+            [sys.executable, script, *dir_flags, *env_flags, *flags],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         return script, flags, message, proc, os.listdir(run_dir)
 
     with ThreadPoolExecutor(max_workers=3) as pool:
@@ -353,8 +410,11 @@ def check_bad_inputs_in_subprocesses(tmp_path, cases):
 @pytest.mark.slow
 def test_bad_input_in_real_processes(tmp_path, finished_runs):
     cases = [(script, flags, message) for script in SCRIPTS for flags, message in SHARED_CASES]
-    cases += [(script, [finished_runs[f[len("RESUME:"):]] if f.startswith("RESUME:") else f for f in flags], message)
-              for script, flags, message in CASES if not ("cuda" in flags and torch.cuda.is_available())]
+    cases += [
+        (script, [finished_runs[f[len("RESUME:") :]] if f.startswith("RESUME:") else f for f in flags], message)
+        for script, flags, message in CASES
+        if not ("cuda" in flags and torch.cuda.is_available())
+    ]
     check_bad_inputs_in_subprocesses(tmp_path, cases)
 
 
@@ -363,5 +423,7 @@ def test_a_truncated_checkpoint_is_refused_clearly(tmp_path, finished_runs):
     broken.mkdir()
     with open(os.path.join(finished_runs["grpo.py"], "last.pt"), "rb") as f:
         (broken / "last.pt").write_bytes(f.read()[:1000])
-    proc = subprocess.run([sys.executable, "grpo.py", "--resume", str(broken)], cwd=ROOT, capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "grpo.py", "--resume", str(broken)], cwd=ROOT, capture_output=True, text=True
+    )
     assert proc.returncode == 2 and "cannot read" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
