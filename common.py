@@ -20,13 +20,16 @@ one copy of its cached keys. `feasible` is True where a node may be chosen. Cost
 length (lower is better); the scripts define reward = -cost where they need one.
 """
 
+import fcntl
 import json
 import math
 import os
 import random
 import re
+import shutil
 import signal
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from typing import NamedTuple, Optional
@@ -847,6 +850,54 @@ def set_rng_state(state: dict, generator: torch.Generator) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+LOCK_FILE = "run.lock"
+_held_locks = {}  # run folder -> its open lock file, held by this process
+
+
+def lock_run_folder(run: Run) -> None:
+    """One process per run folder: an exclusive fcntl.flock on <run>/run.lock, held until the run ends.
+    A second process (new or --resume) exits 2 naming the holder. The kernel drops the lock with its
+    process, so a run killed by SIGKILL resumes."""
+    key = os.path.realpath(run.path)
+    if key in _held_locks:  # this process holds it already (a test runs scripts in process)
+        return
+    os.makedirs(run.path, exist_ok=True)
+    lock = open(os.path.join(run.path, LOCK_FILE), "a+")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        holder = lock.read().strip() or "?"
+        lock.close()
+        fail(f"run folder {run.path} is in use by process {holder}: one process per run; wait for it or stop it")
+    lock.seek(0)
+    lock.truncate()
+    lock.write(f"{os.getpid()}\n")
+    lock.flush()
+    _held_locks[key] = lock
+
+
+def unlock_run_folder(run: Run) -> None:
+    lock = _held_locks.pop(os.path.realpath(run.path), None)
+    if lock is not None:
+        lock.close()  # closing the file drops the flock
+
+
+def run_folder_holder(path: str) -> Optional[str]:
+    """The process id that holds the run folder's lock (a live run), or None (nobody: done, stopped
+    or killed). For the grid and the report."""
+    if not os.path.exists(os.path.join(path, LOCK_FILE)):
+        return None
+    with open(os.path.join(path, LOCK_FILE), "a+") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.seek(0)
+            return lock.read().strip() or "?"
+        fcntl.flock(lock, fcntl.LOCK_UN)
+    return None
+
+
 def restore(run: Run, generator: torch.Generator, optimizer, scaler, **modules) -> LoopState:
     """A new run: a fresh LoopState. A resumed one: each module (model=policy, critic=...) from its
     key in last.pt, the optimizer, the scaler, every random state and the loop state."""
@@ -860,10 +911,35 @@ def restore(run: Run, generator: torch.Generator, optimizer, scaler, **modules) 
     return LoopState(**run.resumed["loop"])
 
 
+class RunWriter(SummaryWriter):
+    """TensorBoard's SummaryWriter, except that a failed log write (a full disk, a vanished folder)
+    stops the run with the same one-line message as a failed checkpoint, not a traceback."""
+
+    def __init__(self, run: Run, **kwargs):
+        super().__init__(run.path, **kwargs)
+        self.run = run
+        # The writer's own thread hits the fault first; the main thread re-raises it at the next
+        # write and reports it here, so the thread's traceback is left unprinted.
+        previous = threading.excepthook
+
+        def excepthook(args):
+            if not (type(args.thread).__name__ == "_AsyncWriterThread" and isinstance(args.exc_value, OSError)):
+                previous(args)
+
+        threading.excepthook = excepthook
+
+    def add_scalar(self, *args, **kwargs):
+        what = f"the TensorBoard log in {self.run.path}"
+        write_or_stop(self.run, None, what, lambda: super(RunWriter, self).add_scalar(*args, **kwargs))
+
+    def close(self):
+        write_or_stop(self.run, None, f"the TensorBoard log in {self.run.path}", super().close)
+
+
 def open_writer(run: Run, args, loop: LoopState) -> SummaryWriter:
     """TensorBoard writer of the run, with the hyperparameters as a markdown table."""
     # purge_step hides the batch scalars a killed run logged after its last checkpoint.
-    writer = SummaryWriter(run.path, purge_step=loop.instances + 1 if run.resumed else None)
+    writer = RunWriter(run, purge_step=loop.instances + 1 if run.resumed else None)
     table = "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
     return writer
@@ -893,6 +969,7 @@ def stop_run(run: Run, writer: SummaryWriter, received: list):
     writer.close()
     last = os.path.join(run.path, "last.pt")
     print(f"stopped: saved {last}; continue with: python {run.script} --resume {run.path}")
+    unlock_run_folder(run)
     sys.exit(128 + received[0])
 
 
@@ -961,38 +1038,72 @@ def save_atomic(obj, path: str) -> None:
             os.remove(tmp)
 
 
-def save_last(run: Run, args, loop: LoopState, generator, optimizer, scaler, **state_dicts) -> None:
+def last_good_checkpoint(run: Run) -> str:
+    """Which last.pt is on disk (where it resumes) and how to continue from it, for an error message."""
+    last = os.path.join(run.path, "last.pt")
+    try:
+        loop = torch.load(last, map_location="cpu", weights_only=True)["loop"]
+    except Exception:
+        return f"no readable {last} is left: start the run again"
+    return (
+        f"the last good checkpoint is {last} (it resumes at epoch {loop['epoch']}, batch {loop['batch']}); "
+        f"free space or fix the folder, then: python {run.script} --resume {run.path}"
+    )
+
+
+def write_or_stop(run: Run, writer: SummaryWriter, path: str, write) -> None:
+    """write(); if it fails (no space, no folder, no permission, an I/O error), flush TensorBoard and
+    stop the run (exit 1) with one line: what could not be written and why, and the good checkpoint."""
+    try:
+        write()
+    except (OSError, RuntimeError) as error:  # torch.save reports a full disk as a RuntimeError
+        if isinstance(error, OSError) and error.strerror:
+            why = error.strerror
+        else:  # torch.save's own words ("[enforce fail at inline_container.cc] unexpected pos") say little
+            why = f"the write stopped part way ({str(error).splitlines()[0][:80]})"
+        if os.path.isdir(run.path):
+            why += f"; {shutil.disk_usage(run.path).free / 2**20:.1f} MiB free there"
+        else:
+            why += "; the run folder is gone"
+        try:
+            if writer is not None:
+                writer.flush()
+        except Exception:
+            pass  # the same fault; the message matters more
+        sys.exit(f"error: cannot write {path} ({why}); {last_good_checkpoint(run)}")
+
+
+def save_last(run: Run, args, loop: LoopState, generator, optimizer, scaler, writer, **state_dicts) -> None:
     """last.pt: everything a resumed run needs to continue where this one stands (state_dicts:
-    model=..., and a script's own parts), written atomically."""
-    save_atomic(
-        {
-            **state_dicts,
-            "args": asdict(args),
-            "script": run.script,
-            "epoch": loop.epoch - (loop.batch == 0),
-            "gradient_updates": loop.gradient_updates,
-            "optimizer": optimizer.state_dict(),
-            "scaler": scaler.state_dict(),
-            "loop": loop.state_dict(),
-            "rng": rng_state(generator),
-        },
-        os.path.join(run.path, "last.pt"),
-    )
+    model=..., and a script's own parts), written atomically; a failed write stops the run."""
+    path = os.path.join(run.path, "last.pt")
+    checkpoint = {
+        **state_dicts,
+        "args": asdict(args),
+        "script": run.script,
+        "epoch": loop.epoch - (loop.batch == 0),
+        "gradient_updates": loop.gradient_updates,
+        "optimizer": optimizer.state_dict(),
+        "scaler": scaler.state_dict(),
+        "loop": loop.state_dict(),
+        "rng": rng_state(generator),
+    }
+    write_or_stop(run, writer, path, lambda: save_atomic(checkpoint, path))
 
 
-def save_best(run: Run, args, loop: LoopState, **state_dicts) -> None:
-    """best.pt: the weights (state_dicts) at the best validation cost so far, written atomically."""
-    save_atomic(
-        {
-            **state_dicts,
-            "args": asdict(args),
-            "script": run.script,
-            "epoch": loop.best_epoch,
-            "gradient_updates": loop.gradient_updates,
-            "val_cost": loop.best_val_cost,
-        },
-        os.path.join(run.path, "best.pt"),
-    )
+def save_best(run: Run, args, loop: LoopState, writer, **state_dicts) -> None:
+    """best.pt: the weights (state_dicts) at the best validation cost so far, written atomically;
+    a failed write stops the run."""
+    path = os.path.join(run.path, "best.pt")
+    checkpoint = {
+        **state_dicts,
+        "args": asdict(args),
+        "script": run.script,
+        "epoch": loop.best_epoch,
+        "gradient_updates": loop.gradient_updates,
+        "val_cost": loop.best_val_cost,
+    }
+    write_or_stop(run, writer, path, lambda: save_atomic(checkpoint, path))
 
 
 def load_best(run: Run, args, **kwargs):
@@ -1022,8 +1133,18 @@ def finish_run(run: Run, args, loop: LoopState, writer: SummaryWriter, best: dic
         "wall_time_s": wall_time,
         "args": asdict(args),
     }
-    with open(os.path.join(run.path, "result.json"), "w") as f:
-        json.dump(result, f, indent=2)
+    path = os.path.join(run.path, "result.json")
+
+    def write_result():  # a temporary file renamed over result.json: never half a file
+        try:
+            with open(f"{path}.tmp", "w") as f:
+                json.dump(result, f, indent=2)
+            os.replace(f"{path}.tmp", path)
+        finally:
+            if os.path.exists(f"{path}.tmp"):
+                os.remove(f"{path}.tmp")
+
+    write_or_stop(run, writer, path, write_result)
     extra = "".join(f"{key} {value:.4f}, " for key, value in more.items())
     print(
         f"{run.env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} ({extra}best epoch "
@@ -1031,3 +1152,4 @@ def finish_run(run: Run, args, loop: LoopState, writer: SummaryWriter, best: dic
         f"{wall_time:.0f}s -> {run.path}"
     )
     writer.close()
+    unlock_run_folder(run)

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from common import evaluate, generate, kool_dataset, mean_over_decisions, tour_cost
-from common import backward_and_clip, build_policy, fail, finish_run, install_stop_handlers, load_best
+from common import backward_and_clip, build_policy, fail, finish_run, install_stop_handlers, load_best, lock_run_folder
 from common import open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
 
 
@@ -131,6 +131,7 @@ if __name__ == "__main__":
         f"{args.num_batches_per_epoch} batches/epoch, {args.updates_per_batch} gradient update(s)/batch, "
         f"{args.total_gradient_updates} planned in total"
     )
+    lock_run_folder(run)  # one process per run folder: a second one exits 2
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -154,7 +155,7 @@ if __name__ == "__main__":
     stop_signals = install_stop_handlers()
 
     def save_checkpoint():  # last.pt: everything a resumed run needs to continue where this one stands
-        save_last(run, args, loop, generator, optimizer, scaler, model=policy.state_dict())
+        save_last(run, args, loop, generator, optimizer, scaler, writer, model=policy.state_dict())
 
     # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
 
@@ -234,7 +235,7 @@ if __name__ == "__main__":
         writer.add_scalar("charts/wall_time_s", loop.wall_time(), epoch)  # x-axis of cost vs time
         if val_cost < loop.best_val_cost:
             loop.best_val_cost, loop.best_epoch = val_cost, epoch
-            save_best(run, args, loop, model=policy.state_dict())
+            save_best(run, args, loop, writer, model=policy.state_dict())
         train_cost, loop.epoch_costs = np.mean(loop.epoch_costs), []
         loop.epoch, loop.batch = epoch + 1, 0
         save_checkpoint()  # the epoch's last act

@@ -39,18 +39,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from common import (
-    Encoder,
-    evaluate,
-    generate,
-    index_instances,
-    kool_dataset,
-    mean_over_decisions,
-    merge_minibatches,
-    tour_cost,
-)
+from common import Encoder, evaluate, generate, index_instances, kool_dataset, mean_over_decisions, merge_minibatches
+from common import tour_cost
 from common import backward_and_clip, build_policy, check_args, finish_run, install_stop_handlers, load_best
-from common import minibatch_count, open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
+from common import lock_run_folder, minibatch_count, open_writer, parse_args, restore, save_best, save_last, stop_run
+from common import update_is_finite
 
 
 @dataclass
@@ -212,6 +205,7 @@ if __name__ == "__main__":
         f"{args.num_batches_per_epoch} batches/epoch, {args.updates_per_batch} gradient update(s)/batch, "
         f"{args.total_gradient_updates} planned in total"
     )
+    lock_run_folder(run)  # one process per run folder: a second one exits 2
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -243,7 +237,9 @@ if __name__ == "__main__":
     stop_signals = install_stop_handlers()
 
     def save_checkpoint():  # last.pt: everything a resumed run needs to continue where this one stands
-        save_last(run, args, loop, generator, optimizer, scaler, model=policy.state_dict(), critic=critic.state_dict())
+        save_last(
+            run, args, loop, generator, optimizer, scaler, writer, model=policy.state_dict(), critic=critic.state_dict()
+        )
 
     # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
 
@@ -364,7 +360,7 @@ if __name__ == "__main__":
         writer.add_scalar("charts/wall_time_s", loop.wall_time(), epoch)  # x-axis of cost vs time
         if val_cost < loop.best_val_cost:
             loop.best_val_cost, loop.best_epoch = val_cost, epoch
-            save_best(run, args, loop, model=policy.state_dict(), critic=critic.state_dict())
+            save_best(run, args, loop, writer, model=policy.state_dict(), critic=critic.state_dict())
         train_cost, loop.epoch_costs = np.mean(loop.epoch_costs), []
         loop.epoch, loop.batch = epoch + 1, 0
         save_checkpoint()  # the epoch's last act

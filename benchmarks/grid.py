@@ -26,6 +26,8 @@ import subprocess
 import sys
 from typing import NamedTuple
 
+from common import run_folder_holder
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ALGOS = ["reinforce", "pomo", "grpo", "p3o", "ppo"]
 SCALES = {
@@ -86,8 +88,12 @@ def run_dir(root: str, run: Run) -> str:
 
 
 def status(root: str, run: Run):
-    """('done' | 'resume' | 'new', the run folder inside run_dir or None)."""
+    """('running' | 'done' | 'resume' | 'new', the run folder inside run_dir or None). A folder whose
+    lock a live process holds is running (common.lock_run_folder), whatever files it has."""
     folders = sorted(glob.glob(os.path.join(run_dir(root, run), "*")))
+    for folder in folders:
+        if run_folder_holder(folder):
+            return "running", folder
     for folder in folders:
         if os.path.exists(os.path.join(folder, "result.json")):
             return "done", folder
@@ -99,7 +105,7 @@ def status(root: str, run: Run):
 
 def command(root: str, run: Run, scale: str, rl4co: bool = False):
     state, folder = status(root, run)
-    if state == "done":
+    if state in ("done", "running"):
         return None
     if state == "resume":
         return [sys.executable, os.path.join(ROOT, f"{run.algo}.py"), "--resume", folder, "--epochs", str(run.epochs)]
@@ -136,6 +142,10 @@ def main():
     for index, run in enumerate(runs, 1):
         cmd = command(root, run, opts.scale, opts.rl4co)
         label = f"[{index}/{len(runs)}] {run.table}: {run.algo} {run.env} seed {run.seed}, {run.epochs} epochs"
+        state, folder = status(root, run)
+        if state == "running":
+            print(f"{label}: running in {folder} (process {run_folder_holder(folder)}), skipped")
+            continue
         if cmd is None:
             print(f"{label}: done, skipped")
             continue

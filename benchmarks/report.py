@@ -27,9 +27,12 @@ import glob
 import json
 import os
 import statistics
+import sys
 from collections import defaultdict
 
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from common import run_folder_holder
 
 ORDER = ["grpo", "p3o", "pomo", "reinforce", "ppo"]
 # "Baseline-Free Policy Optimization for NCO", Table 1 (mean, std over 2 seeds, 100 epochs, 10K greedy).
@@ -105,6 +108,10 @@ def configuration(runs):
 def load_runs(root):
     runs = []
     for path in sorted(glob.glob(os.path.join(root, "**", "result.json"), recursive=True)):
+        holder = run_folder_holder(os.path.dirname(path))
+        if holder:  # a live process writes this run (e.g. extended with --resume): its result.json is old
+            print(f"skipped {os.path.dirname(path)}: running (process {holder})", file=sys.stderr)
+            continue
         with open(path) as f:
             result = json.load(f)
         result["path"] = os.path.dirname(path)

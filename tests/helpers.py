@@ -126,3 +126,16 @@ def exit_in_process(script, *flags):
     finally:
         sys.argv = argv
     raise AssertionError(f"{script} {' '.join(flags)} did not exit")
+
+
+def hold_lock(folder):
+    """A process that holds the run folder's lock the way a run does, until killed."""
+    code = (
+        "import fcntl, os, sys, time; f = open(sys.argv[1], 'a+'); fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB); "
+        "f.seek(0); f.truncate(); f.write(str(os.getpid())); f.flush(); print('locked', flush=True); time.sleep(120)"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, os.path.join(folder, "run.lock")], stdout=subprocess.PIPE, text=True
+    )
+    assert proc.stdout.readline().strip() == "locked"
+    return proc

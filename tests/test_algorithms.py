@@ -55,7 +55,7 @@ def test_shared_args_blocks_are_identical():
 # last line) of each block, found by a piece of each. Whitespace, line breaks and trailing commas
 # are ignored, so the formatter may wrap a block differently at another indentation.
 SHARED_BLOCKS = [
-    ("args.total_gradient_updates =", "planned in total"),
+    ("args.total_gradient_updates =", "lock_run_folder(run)"),
     ("# TRY NOT TO MODIFY: seeding", "val_set, test_set ="),
     ("# fp16 needs loss scaling", "autocast = lambda"),
     ("writer = open_writer(run, args, loop)", "stop_signals = install_stop_handlers()"),

@@ -1,5 +1,6 @@
 """The non-training scripts: inference modes and gaps, the experiment grid, the report."""
 
+import glob
 import json
 import os
 import subprocess
@@ -14,7 +15,7 @@ from benchmarks import report as report_module
 from benchmarks.evaluate import best_costs, dihedral8, gap_percent
 from benchmarks.report import main as report_main
 from common import AttentionModel, check_tours, evaluate, generate, make_env, tour_cost
-from helpers import ROOT, TINY, run_in_process
+from helpers import ROOT, TINY, hold_lock, run_in_process
 
 
 @pytest.mark.parametrize("name", ["tsp10", "cvrp10"])
@@ -67,6 +68,7 @@ def test_gap_against_published_and_per_instance_references():
     assert gap == pytest.approx(10.0) and against == "per-instance reference"
 
 
+@pytest.mark.slow
 def test_evaluate_script_on_a_checkpoint(tmp_path):
     _, run_path = run_in_process("pomo.py", tmp_path, "--env", "tsp10", *TINY)
     reference = tmp_path / "ref.json"
@@ -120,6 +122,7 @@ def test_grid_composition_and_filters():
         grid_module.select(runs, ["colour=red"])
 
 
+@pytest.mark.slow
 def test_grid_skips_finished_runs_and_resumes_interrupted_ones(tmp_path):
     root = str(tmp_path)
     done, cut, new = grid_module.grid("cpu")[:3]
@@ -239,6 +242,7 @@ def test_report_names_the_configuration_of_its_runs(tmp_path):
     assert "MIXED, 2 of 3 runs with --rl4co" in report_module.configuration(runs + [{"args": {}}])
 
 
+@pytest.mark.slow
 def test_grid_rl4co_passes_the_flag_and_keeps_a_root_of_its_own(tmp_path):
     run = grid_module.grid("cpu")[0]
     assert "--rl4co" in grid_module.command(str(tmp_path), run, "cpu", rl4co=True)
@@ -361,3 +365,24 @@ def test_compare_runs_tabulates_each_epochs_validation_and_training_cost(tmp_pat
     )
     table = open(tmp_path / "out" / "curves.md").read()
     assert proc.returncode == 0 and f"| 1 | {rows[1][1]:.3f} ({rows[1][2]:.2f}) | {rows[1][1]:.3f}" in table
+
+
+def test_grid_and_report_treat_a_locked_run_folder_as_running(tmp_path, capsys):
+    root = str(tmp_path)
+    run = grid_module.grid("cpu")[0]
+    folder = os.path.join(grid_module.run_dir(root, run), "tsp20__x__1")
+    os.makedirs(folder)
+    open(os.path.join(folder, "last.pt"), "w").close()
+    fake_run(root, "grpo", "tsp20", 7, 4, 3.9, 3, 10, [4.0, 3.9])  # a finished run, extended with --resume
+    extended = glob.glob(os.path.join(root, "tsp20__grpo__s7__e4", "*"))[0]
+    holders = [hold_lock(folder), hold_lock(extended)]
+    try:
+        assert grid_module.status(root, run) == ("running", folder) and grid_module.command(root, run, "cpu") is None
+        assert [r["path"] for r in report_module.load_runs(root)] == []
+        assert f"skipped {extended}: running (process {holders[1].pid})" in capsys.readouterr().err
+    finally:
+        for holder in holders:
+            holder.kill()
+            holder.wait()
+    assert grid_module.status(root, run) == ("resume", folder)  # killed: the lock is gone, the run resumes
+    assert [r["path"] for r in report_module.load_runs(root)] == [extended]

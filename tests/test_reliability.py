@@ -1,8 +1,11 @@
 """Long runs survive interruption, bad input gets a clear answer, numbers are reproducible."""
 
+import errno
+import glob
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -13,7 +16,7 @@ import pytest
 import torch
 
 import common
-from helpers import ROOT, TINY, exit_in_process, read_run, run_in_process, run_script
+from helpers import ROOT, TINY, exit_in_process, hold_lock, read_run, run_in_process, run_script
 
 SCRIPTS = ["reinforce.py", "pomo.py", "grpo.py", "p3o.py", "ppo.py"]
 # 3 epochs of 10 batches: long enough for a signal sent after epoch 0 to land inside the run.
@@ -284,6 +287,7 @@ def test_a_collapsed_fp16_loss_scale_stops_the_run(tmp_path, monkeypatch):
 # -- determinism --------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", ["grpo.py"])
 def test_same_seed_same_result(tmp_path, script):
     first = costs(run_in_process(script, tmp_path / "a", "--env", "cvrp10", *TINY, *extra(script))[1])
@@ -427,3 +431,100 @@ def test_a_truncated_checkpoint_is_refused_clearly(tmp_path, finished_runs):
         [sys.executable, "grpo.py", "--resume", str(broken)], cwd=ROOT, capture_output=True, text=True
     )
     assert proc.returncode == 2 and "cannot read" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+# -- faults while writing, and one process per run folder ---------------------------------------
+
+
+def fail_writes_of(monkeypatch, name, after=0):
+    """torch.save into `name` (last.pt, best.pt) raises ENOSPC after `after` good writes of it."""
+    original, writes = torch.save, [0]
+
+    def save(obj, f, *args, **kwargs):
+        if getattr(f, "name", "").endswith(f"{name}.tmp"):
+            writes[0] += 1
+            if writes[0] > after:
+                f.write(b"half a checkpoint")
+                raise OSError(errno.ENOSPC, "No space left on device")
+        return original(obj, f, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "save", save)
+
+
+def test_a_full_disk_stops_the_run_with_the_last_good_checkpoint_and_the_resume_command(tmp_path, monkeypatch):
+    fail_writes_of(monkeypatch, "last.pt", after=1)  # epoch 0's last.pt is written, epoch 1's is not
+    with pytest.raises(SystemExit) as stop:
+        run_in_process("grpo.py", tmp_path, "--env", "tsp10", *TINY)
+    message, (run_path,) = str(stop.value.code), os.listdir(tmp_path)
+    run_path = str(tmp_path / run_path)
+    assert (
+        message.startswith(f"error: cannot write {run_path}/last.pt (No space left on device; ") and "\n" not in message
+    )
+    assert f"the last good checkpoint is {run_path}/last.pt (it resumes at epoch 1, batch 0)" in message
+    assert message.endswith(f"then: python grpo.py --resume {run_path}")
+    assert not [f for f in os.listdir(run_path) if f.endswith(".tmp")]
+    last = torch.load(os.path.join(run_path, "last.pt"), weights_only=True)  # intact and loadable
+    assert last["loop"]["epoch"] == 1 and torch.load(os.path.join(run_path, "best.pt"), weights_only=True)
+    monkeypatch.undo()  # the disk has space again: the resume finishes the run
+    run_in_process("grpo.py", tmp_path, "--resume", run_path)
+    assert json.load(open(os.path.join(run_path, "result.json")))["gradient_updates"] == 64
+
+
+def test_a_failed_first_best_checkpoint_says_there_is_no_good_checkpoint(tmp_path, monkeypatch):
+    fail_writes_of(monkeypatch, "best.pt")
+    with pytest.raises(SystemExit) as stop:
+        run_in_process("pomo.py", tmp_path, "--env", "tsp10", *TINY)
+    message = str(stop.value.code)
+    assert "cannot write" in message and "best.pt (No space left on device" in message
+    assert "no readable" in message and "last.pt is left: start the run again" in message
+
+
+def test_a_failed_result_json_keeps_the_checkpoints(tmp_path, monkeypatch):
+    def no_space(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(common.json, "dump", no_space)
+    with pytest.raises(SystemExit) as stop:
+        run_in_process("reinforce.py", tmp_path, "--env", "tsp10", *TINY, *extra("reinforce.py"))
+    message, run_path = str(stop.value.code), str(tmp_path / os.listdir(tmp_path)[0])
+    assert message.startswith(f"error: cannot write {run_path}/result.json (No space left on device")
+    assert "(it resumes at epoch 2, batch 0)" in message  # finished: a resume only reruns the test
+    assert sorted(f for f in os.listdir(run_path) if not f.startswith("events")) == ["best.pt", "last.pt", "run.lock"]
+
+
+def test_a_vanished_run_folder_is_a_message(tmp_path, monkeypatch):
+    original, calls = common.evaluate, [0]
+
+    def evaluate_then_lose_the_folder(*args, **kwargs):
+        calls[0] += 1
+        if calls[0] == 2:  # epoch 1's validation: a cleaned scratch disk
+            folder = glob.glob(str(tmp_path / "*"))[0]
+            os.rename(folder, f"{folder}.gone")  # atomic, unlike rmtree beside TensorBoard's writer thread
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(common, "evaluate", evaluate_then_lose_the_folder)
+    with pytest.raises(SystemExit) as stop:
+        run_in_process("grpo.py", tmp_path, "--env", "tsp10", *TINY)
+    message = str(stop.value.code)
+    assert "cannot write" in message and "(No such file or directory; the run folder is gone)" in message
+    assert "start the run again" in message
+
+
+def test_one_process_per_run_folder_and_a_killed_holder_does_not_block(tmp_path, finished_runs):
+    folder = str(tmp_path / "run")
+    shutil.copytree(finished_runs["grpo.py"], folder)
+    holder = hold_lock(folder)
+    try:
+        assert common.run_folder_holder(folder) == str(holder.pid)
+        code, stderr = exit_in_process("grpo.py", "--resume", folder, "--epochs", "3")
+        assert code == 2 and f"run folder {folder} is in use by process {holder.pid}" in stderr, stderr
+        assert len(stderr.strip().splitlines()) == 1
+        with pytest.raises(SystemExit):  # a new run that lands on the same folder: the same answer
+            common.lock_run_folder(common.Run("grpo.py", folder, None, None, None, None))
+    finally:
+        holder.kill()  # SIGKILL: the kernel drops its flock
+        holder.wait()
+    assert common.run_folder_holder(folder) is None
+    run_in_process("grpo.py", tmp_path, "--resume", folder, "--epochs", "3")
+    assert json.load(open(os.path.join(folder, "result.json")))["args"]["epochs"] == 3
+    assert common.run_folder_holder(folder) is None  # released at the end of the run
