@@ -854,6 +854,16 @@ LOCK_FILE = "run.lock"
 _held_locks = {}  # run folder -> its open lock file, held by this process
 
 
+def try_lock(lock) -> Optional[str]:
+    """Take the exclusive flock on an open lock file without waiting: None, or the holder's pid."""
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return None
+    except BlockingIOError:
+        lock.seek(0)
+        return lock.read().strip() or "?"
+
+
 def lock_run_folder(run: Run) -> None:
     """One process per run folder: an exclusive fcntl.flock on <run>/run.lock, held until the run ends.
     A second process (new or --resume) exits 2 naming the holder. The kernel drops the lock with its
@@ -863,11 +873,8 @@ def lock_run_folder(run: Run) -> None:
         return
     os.makedirs(run.path, exist_ok=True)
     lock = open(os.path.join(run.path, LOCK_FILE), "a+")
-    try:
-        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        lock.seek(0)
-        holder = lock.read().strip() or "?"
+    holder = try_lock(lock)
+    if holder:
         lock.close()
         fail(f"run folder {run.path} is in use by process {holder}: one process per run; wait for it or stop it")
     lock.seek(0)
@@ -889,13 +896,7 @@ def run_folder_holder(path: str) -> Optional[str]:
     if not os.path.exists(os.path.join(path, LOCK_FILE)):
         return None
     with open(os.path.join(path, LOCK_FILE), "a+") as lock:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            lock.seek(0)
-            return lock.read().strip() or "?"
-        fcntl.flock(lock, fcntl.LOCK_UN)
-    return None
+        return try_lock(lock)  # closing the file drops a lock taken here
 
 
 def restore(run: Run, generator: torch.Generator, optimizer, scaler, **modules) -> LoopState:
@@ -917,23 +918,24 @@ class RunWriter(SummaryWriter):
 
     def __init__(self, run: Run, **kwargs):
         super().__init__(run.path, **kwargs)
-        self.run = run
+        self.run, self.what = run, f"the TensorBoard log in {run.path}"
         # The writer's own thread hits the fault first; the main thread re-raises it at the next
         # write and reports it here, so the thread's traceback is left unprinted.
-        previous = threading.excepthook
+        if not getattr(threading.excepthook, "quiet_tensorboard", False):
+            previous = threading.excepthook
 
-        def excepthook(args):
-            if not (type(args.thread).__name__ == "_AsyncWriterThread" and isinstance(args.exc_value, OSError)):
-                previous(args)
+            def excepthook(args):
+                if not (type(args.thread).__name__ == "_AsyncWriterThread" and isinstance(args.exc_value, OSError)):
+                    previous(args)
 
-        threading.excepthook = excepthook
+            excepthook.quiet_tensorboard = True
+            threading.excepthook = excepthook
 
     def add_scalar(self, *args, **kwargs):
-        what = f"the TensorBoard log in {self.run.path}"
-        write_or_stop(self.run, None, what, lambda: super(RunWriter, self).add_scalar(*args, **kwargs))
+        write_or_stop(self.run, None, self.what, lambda: super(RunWriter, self).add_scalar(*args, **kwargs))
 
     def close(self):
-        write_or_stop(self.run, None, f"the TensorBoard log in {self.run.path}", super().close)
+        write_or_stop(self.run, None, self.what, super().close)
 
 
 def open_writer(run: Run, args, loop: LoopState) -> SummaryWriter:
@@ -1023,19 +1025,24 @@ def update_is_finite(loss, grad_norm, scaler, loop: LoopState, max_in_a_row: int
     return False
 
 
-def save_atomic(obj, path: str) -> None:
-    """torch.save to a temporary file, flush it to disk, then rename over `path`: a crash or a kill
-    mid-write leaves the previous file intact (rename is atomic on POSIX)."""
+def write_atomic(path: str, write, mode: str = "wb") -> None:
+    """write(f) into a temporary file, flush it to disk, then rename over `path`: a crash, a kill or
+    a failed write leaves the previous file intact and no temporary (rename is atomic on POSIX)."""
     tmp = f"{path}.tmp"
     try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
+        with open(tmp, mode) as f:
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def save_atomic(obj, path: str) -> None:
+    """torch.save(obj) to `path` with `write_atomic`."""
+    write_atomic(path, lambda f: torch.save(obj, f))
 
 
 def last_good_checkpoint(run: Run) -> str:
@@ -1134,17 +1141,7 @@ def finish_run(run: Run, args, loop: LoopState, writer: SummaryWriter, best: dic
         "args": asdict(args),
     }
     path = os.path.join(run.path, "result.json")
-
-    def write_result():  # a temporary file renamed over result.json: never half a file
-        try:
-            with open(f"{path}.tmp", "w") as f:
-                json.dump(result, f, indent=2)
-            os.replace(f"{path}.tmp", path)
-        finally:
-            if os.path.exists(f"{path}.tmp"):
-                os.remove(f"{path}.tmp")
-
-    write_or_stop(run, writer, path, write_result)
+    write_or_stop(run, writer, path, lambda: write_atomic(path, lambda f: json.dump(result, f, indent=2), "w"))
     extra = "".join(f"{key} {value:.4f}, " for key, value in more.items())
     print(
         f"{run.env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} ({extra}best epoch "

@@ -142,12 +142,10 @@ def main():
     for index, run in enumerate(runs, 1):
         cmd = command(root, run, opts.scale, opts.rl4co)
         label = f"[{index}/{len(runs)}] {run.table}: {run.algo} {run.env} seed {run.seed}, {run.epochs} epochs"
-        state, folder = status(root, run)
-        if state == "running":
-            print(f"{label}: running in {folder} (process {run_folder_holder(folder)}), skipped")
-            continue
-        if cmd is None:
-            print(f"{label}: done, skipped")
+        if cmd is None:  # done or running: say which
+            state, folder = status(root, run)
+            running = f"running in {folder} (process {run_folder_holder(folder)})" if state == "running" else ""
+            print(f"{label}: {running or 'done'}, skipped")
             continue
         print(f"{label}: {' '.join(cmd[1:])}", flush=True)
         if not opts.dry_run:

@@ -1,8 +1,12 @@
 """Helpers for the subprocess runs of the training scripts."""
 
+import contextlib
 import glob
+import io
 import json
 import os
+import runpy
+import signal
 import subprocess
 import sys
 
@@ -86,45 +90,38 @@ def read_run(run_path):
     return result, scalars, best, last
 
 
-def run_in_process(script, run_dir, *flags):
-    """Like run_script, but runs the script's __main__ in this process (no ~1.5 s interpreter and
-    torch start-up): for the many short runs whose exit path is not under test. Returns
-    (captured stdout, run folder)."""
-    import contextlib
-    import io
-    import runpy
-    import signal
-
+def main_in_process(script, flags, out, err=None):
+    """Run the script's __main__ in this process with `flags` (no ~1.5 s interpreter and torch
+    start-up), its stdout (and stderr, if given) into the buffers; sys.argv and the signal handlers
+    are restored afterwards."""
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    argv, out = sys.argv, io.StringIO()
-    sys.argv = [script, "--run-dir", str(run_dir), *flags]
+    argv, sys.argv = sys.argv, [script, *flags]
     try:
-        with contextlib.redirect_stdout(out):
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err) if err else contextlib.nullcontext():
             runpy.run_path(os.path.join(ROOT, script), run_name="__main__")
     finally:
         sys.argv = argv
         for s, handler in handlers.items():
             signal.signal(s, handler)
+
+
+def run_in_process(script, run_dir, *flags):
+    """Like run_script, but in this process (`main_in_process`): for the many short runs whose exit
+    path is not under test. Returns (captured stdout, run folder)."""
+    out = io.StringIO()
+    main_in_process(script, ["--run-dir", str(run_dir), *flags], out)
     runs = sorted(glob.glob(os.path.join(str(run_dir), "*")))
     return out.getvalue(), (runs[-1] if runs else None)
 
 
 def exit_in_process(script, *flags):
-    """Run the script's __main__ in this process with `flags` (no --run-dir added), expecting it to
-    exit: (exit status, captured stderr)."""
-    import contextlib
-    import io
-    import runpy
-
-    argv, err = sys.argv, io.StringIO()
-    sys.argv = [script, *flags]
+    """Run the script in this process (`main_in_process`, no --run-dir added), expecting it to exit:
+    (exit status, captured stderr)."""
+    err = io.StringIO()
     try:
-        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-            runpy.run_path(os.path.join(ROOT, script), run_name="__main__")
+        main_in_process(script, flags, io.StringIO(), err)
     except SystemExit as stop:
         return stop.code, err.getvalue()
-    finally:
-        sys.argv = argv
     raise AssertionError(f"{script} {' '.join(flags)} did not exit")
 
 
