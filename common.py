@@ -20,6 +20,7 @@ one copy of its cached keys. `feasible` is True where a node may be chosen. Cost
 length (lower is better); the scripts define reward = -cost where they need one.
 """
 
+import argparse
 import fcntl
 import json
 import math
@@ -141,6 +142,29 @@ def index_instances(instance: dict, index) -> dict:
 
 def instances_to(instance: dict, device) -> dict:
     return {key: value.to(device) for key, value in instance.items()}
+
+
+def check_instance(env: Env, instance: dict) -> None:
+    """ValueError unless `instance` is a batch of `env.problem` instances of any size, as the
+    Conventions above say: a TSP policy gets no demands, a CVRP policy gets them, coordinates are
+    2-D. Shapes only (no device sync), so the policy checks every batch it encodes."""
+    locs = instance.get("locs")
+    if locs is None or locs.dim() != 3 or locs.shape[-1] != 2:
+        shape = None if locs is None else tuple(locs.shape)
+        raise ValueError(f"{env.problem} instance: 'locs' must be (batch, nodes, 2) coordinates, got {shape}")
+    if env.problem == "tsp" and "demand" in instance:
+        raise ValueError("a TSP policy got CVRP instances (they have demands): load a CVRP checkpoint for them")
+    if env.problem == "cvrp":
+        demand = instance.get("demand")
+        if demand is None:
+            raise ValueError("a CVRP policy got instances without demands (TSP data?): load a TSP checkpoint for them")
+        if tuple(demand.shape) != tuple(locs.shape[:2]):
+            raise ValueError(
+                f"cvrp instance: 'demand' must be (batch, nodes) = {tuple(locs.shape[:2])} with the depot's 0 "
+                f"first, got {tuple(demand.shape)}"
+            )
+    if locs.shape[1] < 2:
+        raise ValueError(f"{env.problem} instance with {locs.shape[1]} node(s): expected at least 2")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -426,7 +450,9 @@ class AttentionModel(nn.Module):
         self.project_out = nn.Linear(embed_dim, embed_dim, bias=False)
 
     def encode(self, instance: dict) -> Cache:
-        """Run the encoder and precompute the decoder's keys, values and fixed context."""
+        """Run the encoder and precompute the decoder's keys, values and fixed context. Instances of
+        any size: the weights do not depend on n (`check_instance` says what else must match)."""
+        check_instance(self.env, instance)
         x = self.encoder(instance)  # (B, n, D)
         batch, n, dim = x.shape
         glimpse_key, glimpse_val, logit_key = self.project_nodes(x).chunk(3, dim=-1)  # 3 x (B, n, D)
@@ -545,12 +571,14 @@ class AttentionModel(nn.Module):
         if decode_type not in ("sample", "greedy"):
             raise ValueError(f"unknown decode_type {decode_type!r}: expected 'sample' or 'greedy'")
         env = self.env
-        batch, device = instance["locs"].shape[0], instance["locs"].device
-        if multistart and num_traj > env.num_loc:
-            raise ValueError(f"{num_traj} start nodes requested but {env.name} has only {env.num_loc}")
+        batch, nodes, device = *instance["locs"].shape[:2], instance["locs"].device
+        # The size comes from the instances, not from the env the policy was built with.
+        num_loc = nodes - (env.problem == "cvrp")  # cities or customers
+        if multistart and num_traj > num_loc:
+            raise ValueError(f"{num_traj} start nodes requested but the instances have only {num_loc}")
         state = init_state(env, instance, num_traj)
         # TSP ends after exactly n steps; CVRP after at most 2n (a depot visit after each customer).
-        max_steps = env.num_loc if env.problem == "tsp" else 2 * env.num_loc
+        max_steps = num_loc if env.problem == "tsp" else 2 * num_loc
         actions, log_likelihood, entropy, decisions = [], 0.0, [], []
         done_check_every = 1 if device.type == "cpu" else 8
         for t in range(max_steps):
@@ -582,7 +610,7 @@ class AttentionModel(nn.Module):
                 decisions.append(step_decision)
             # The CVRP done check syncs with the device: test it only once a finish is possible and,
             # on a GPU, every 8th step (idle depot steps after the finish cost nothing but time).
-            if env.problem == "cvrp" and t >= env.num_loc and (t - env.num_loc) % done_check_every == 0:
+            if env.problem == "cvrp" and t >= num_loc and (t - num_loc) % done_check_every == 0:
                 if bool(state.done.all()):
                     break
         if not need_log_likelihood:
@@ -679,6 +707,13 @@ def fail(message: str):
     sys.exit(2)
 
 
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse for the tools in benchmarks/: bad input is one line and exit 2 (`fail`), as in the scripts."""
+
+    def error(self, message):
+        fail(f"{self.prog}: {message}")
+
+
 def check_args(args, names, ok, expected: str) -> None:
     """fail() naming the first field in `names` whose value is not ok(value)."""
     for name in names:
@@ -730,6 +765,11 @@ class Run(NamedTuple):
     amp_dtype: Optional[torch.dtype]  # autocast dtype; None = plain float32
     resumed: Optional[dict]  # last.pt of the run being resumed; None for a new run
 
+    @property
+    def precision(self) -> str:
+        """What the start line prints: "float32", "float16 autocast" or "bfloat16 autocast"."""
+        return "float32" if self.amp_dtype is None else f"{str(self.amp_dtype).removeprefix('torch.')} autocast"
+
 
 # What a resumed run keeps (with a script's own `keep`): its data, batch position and model shape.
 RESUME_KEEPS = ("env", "train_size", "batch_size", "n_layers", "n_heads", "embed_dim", "normalization")
@@ -770,6 +810,13 @@ def parse_args(Args, script_file: str, keep: tuple = ()):
     except ValueError as error:
         fail(str(error))
     args.eval_batch_size = args.eval_batch_size or (1024 if device.type == "cuda" else 128)
+    if not 0 <= args.seed < 2**32:  # numpy's seed range
+        fail(f"--seed {args.seed} is invalid: expected an integer in 0..{2**32 - 1}")
+    if args.track:
+        try:
+            import wandb  # noqa: F401 (optional: only --track needs it)
+        except ImportError:
+            fail("--track needs Weights & Biases, which is not installed: pip install wandb (or leave out --track)")
     check_args(args, POSITIVE_INT_ARGS, lambda v: v >= 1, "an integer >= 1")
     for name in ("val_size", "test_size"):
         if getattr(args, name) > 10_000:
@@ -826,6 +873,48 @@ class LoopState:
 
     def state_dict(self) -> dict:
         return {**asdict(self), "wall_time_s": self.wall_time()}
+
+
+def duration(seconds: float) -> str:
+    """12s, 4m05s, 2h07m."""
+    seconds = int(round(seconds))
+    if seconds < 60:
+        return f"{seconds}s"
+    if seconds < 3600:
+        return f"{seconds // 60}m{seconds % 60:02d}s"
+    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
+
+
+class Progress:
+    """Live progress of a long pass: a line every `every_s` seconds, and at each tenth of the pass
+    when `min_gap_s` have passed since the last line (short passes stay quiet): step i/N, ms per
+    step, the latest cost, the ETA of the pass and, with `after` more steps of the same kind to come
+    (a run's later epochs), the ETA of those too. `done`: steps already done before this session.
+    Lines go to stdout, or to `file` (the tools in benchmarks/ keep their stdout for results)."""
+
+    def __init__(self, label: str, total: int, done: int = 0, after: int = 0, every_s=30.0, min_gap_s=5.0, file=None):
+        self.label, self.total, self.first_done, self.after, self.file = label, total, done, after, file
+        self.every_s, self.min_gap_s = every_s, min_gap_s
+        self.start = self.last_line = time.time()
+        self.next_tenth = 10 * done // max(total, 1) + 1
+
+    def update(self, done: int, cost: float, unit: str = "batch") -> None:
+        now = time.time()
+        since_line, tenth = now - self.last_line, 10 * done // max(self.total, 1)
+        if done >= self.total or not (
+            since_line >= self.every_s or (tenth >= self.next_tenth and since_line >= self.min_gap_s)
+        ):
+            return  # the end of the pass has its own summary line
+        self.last_line, self.next_tenth = now, tenth + 1
+        per_step = (now - self.start) / max(done - self.first_done, 1)
+        left = self.total - done
+        later = f", {duration((left + self.after) * per_step)} for the remaining epochs' batches" if self.after else ""
+        print(
+            f"  {self.label}: {unit} {done}/{self.total}, {1000 * per_step:.0f} ms/{unit}, cost {cost:.4f}, "
+            f"ETA {duration(left * per_step)}{later}",
+            file=self.file or sys.stdout,
+            flush=True,
+        )
 
 
 def rng_state(generator: torch.Generator) -> dict:
@@ -939,7 +1028,22 @@ class RunWriter(SummaryWriter):
 
 
 def open_writer(run: Run, args, loop: LoopState) -> SummaryWriter:
-    """TensorBoard writer of the run, with the hyperparameters as a markdown table."""
+    """TensorBoard writer of the run, with the hyperparameters as a markdown table. With --track,
+    Weights & Biases mirrors it (CleanRL's way: `sync_tensorboard`, so the scripts log once)."""
+    if args.track:  # before the writer exists: wandb patches TensorBoard's writer to follow it
+        import wandb
+
+        name = os.path.basename(os.path.normpath(run.path))
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=asdict(args),
+            name=name,
+            id=re.sub(r"[^A-Za-z0-9_-]", "-", name)[:64],  # a resumed run continues the same wandb run
+            resume="allow",
+            save_code=True,
+        )
     # purge_step hides the batch scalars a killed run logged after its last checkpoint.
     writer = RunWriter(run, purge_step=loop.instances + 1 if run.resumed else None)
     table = "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
@@ -1119,6 +1223,45 @@ def load_best(run: Run, args, **kwargs):
     policy = build_policy(run.env, args, **kwargs)
     policy.load_state_dict(best["model"])
     return policy.to(run.device), best
+
+
+def load_policy(path: str, device="cpu") -> AttentionModel:
+    """The policy of a best.pt or last.pt of any of the five scripts, in eval mode on `device`.
+
+    It solves instances of any size of its problem: the AM's weights do not depend on n, so a tsp50
+    checkpoint takes tsp100 instances (the size comes from each batch). For example
+        policy = load_policy("checkpoints/tsp50/best.pt")
+        with torch.inference_mode():
+            tours = policy.greedy({"locs": torch.rand(8, 100, 2)}).actions  # (8, 1, 100)
+    A file that is not such a checkpoint is a ValueError naming it.
+    """
+    if not os.path.isfile(path):
+        raise ValueError(f"checkpoint {path!r} is not a file: expected the best.pt or last.pt of a run")
+    try:
+        checkpoint = torch.load(path, map_location=device, weights_only=True)
+    except Exception as error:  # not a torch file, truncated, or holding more than tensors
+        first_sentence = (str(error).strip().splitlines() or [""])[0].split(". ")[0]
+        raise ValueError(
+            f"{path} is not a checkpoint of the five scripts ({type(error).__name__}: {first_sentence})"
+        ) from None
+    if not isinstance(checkpoint, dict) or not {"model", "args"} <= checkpoint.keys():
+        found = sorted(checkpoint)[:8] if isinstance(checkpoint, dict) else type(checkpoint).__name__
+        raise ValueError(f"{path} is not a checkpoint of the five scripts: expected 'model' and 'args', found {found}")
+    args = checkpoint["args"]
+    try:
+        policy = AttentionModel(
+            make_env(args["env"]),
+            args["embed_dim"],
+            args["n_layers"],
+            args["n_heads"],
+            normalization=args["normalization"],
+            graph_context=args.get("graph_context", True),
+        )
+        policy.load_state_dict(checkpoint["model"])
+    except (KeyError, RuntimeError, ValueError) as error:
+        first_line = str(error).strip().splitlines()[0]
+        raise ValueError(f"{path}: the weights do not fit the model its args describe ({first_line})") from None
+    return policy.to(device).eval()
 
 
 def finish_run(run: Run, args, loop: LoopState, writer: SummaryWriter, best: dict, test_cost: float, **more) -> None:

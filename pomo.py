@@ -27,7 +27,7 @@ from typing import Literal, Optional
 import numpy as np
 import torch
 
-from common import evaluate, generate, kool_dataset, mean_over_decisions, tour_cost
+from common import Progress, evaluate, generate, kool_dataset, mean_over_decisions, tour_cost
 from common import backward_and_clip, build_policy, fail, finish_run, install_stop_handlers, load_best, lock_run_folder
 from common import open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
 
@@ -78,6 +78,12 @@ class Args:
     """stop the run after this many updates in a row with a non-finite loss or gradient"""
     compile: bool = False
     """torch.compile the encoder(s): meant for CUDA (slower on a small CPU, see the README)"""
+    track: bool = False
+    """if toggled, the run is also tracked with Weights & Biases (optional: pip install wandb)"""
+    wandb_project_name: str = "baseline-free-nco"
+    """the wandb project name"""
+    wandb_entity: Optional[str] = None
+    """the entity (team) of the wandb project"""
     rl4co: bool = False
     """run the paper's RL4CO configuration where it differs from the textbook algorithm (README: RL4CO behaviour)"""
 
@@ -127,7 +133,7 @@ if __name__ == "__main__":
     args.updates_per_batch = 1
     args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
     print(
-        f"{'resuming' if run.resumed else 'run'} {run.path}: {device}, autocast {amp_dtype}, "
+        f"{'resuming' if run.resumed else 'run'} {run.path}: {device}, {run.precision}, "
         f"{args.num_batches_per_epoch} batches/epoch, {args.updates_per_batch} gradient update(s)/batch, "
         f"{args.total_gradient_updates} planned in total"
     )
@@ -162,6 +168,8 @@ if __name__ == "__main__":
     for epoch in range(loop.epoch, args.epochs):
         policy.train()
         epoch_start, first_batch = time.time(), loop.batch if epoch == loop.epoch else 0
+        later_batches = (args.epochs - epoch - 1) * args.num_batches_per_epoch
+        progress = Progress(f"epoch {epoch}", args.num_batches_per_epoch, first_batch, later_batches)
         for batch_idx in range(first_batch, args.num_batches_per_epoch):
             batch_start = time.time()
             batch_size = min(args.batch_size, args.train_size - batch_idx * args.batch_size)
@@ -207,6 +215,7 @@ if __name__ == "__main__":
             )
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)
+            progress.update(batch_idx + 1, loop.epoch_costs[-1])  # a line every 30 s or tenth of the epoch
             if stop_signals:
                 loop.epoch, loop.batch = epoch, batch_idx + 1
                 save_checkpoint()

@@ -13,6 +13,8 @@ import os
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from common import ArgumentParser
+
 
 def epoch_curves(run_path):
     """[(epoch, val cost, mean training cost of the epoch, gradient updates)] from a run's event files."""
@@ -32,7 +34,7 @@ def epoch_curves(run_path):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", help="run folders (runs/<run_name>)")
     parser.add_argument("--labels", nargs="*", default=None, help="one label per run (default: the folder names)")
     parser.add_argument("--out", required=True, help="output folder")

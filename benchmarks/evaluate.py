@@ -1,9 +1,13 @@
-"""Score a checkpoint of any of the five scripts on Kool et al.'s fixed test set, with the field's
-inference modes, and print cost and optimality gap per mode.
+"""Score a checkpoint of any of the five scripts with the field's inference modes, and print cost and
+optimality gap per mode: on Kool et al.'s fixed test set (of the checkpoint's size or, with --env,
+another size: the tsp50 -> tsp100 generalization table), or on TSPLIB/CVRPLIB files against their
+published optima.
 
     python -m benchmarks.evaluate runs/tsp50__grpo__42__1700000000/best.pt
     python -m benchmarks.evaluate best.pt --test-size 1000 --modes greedy aug_multistart --json
     python -m benchmarks.evaluate best.pt --reference refs/tsp50_test.json   # exact per-instance gaps
+    python -m benchmarks.evaluate checkpoints/tsp50/best.pt --env tsp100     # trained on 50, tested on 100
+    python -m benchmarks.evaluate checkpoints/tsp50/best.pt --files data/tsplib/*.tsp   # gaps to optima
 
 Modes: `greedy` (one trajectory), `multistart` (greedy from N forced starts, the best; N = all nodes
 by default), `aug` (greedy on the 8 dihedral transforms of the unit square, the best), `aug_multistart`
@@ -11,25 +15,34 @@ by default), `aug` (greedy on the 8 dihedral transforms of the unit square, the 
 `check_tours` before it is scored. Gap = mean cost / mean reference cost - 1, against per-instance
 reference costs when `--reference` is given (benchmarks/reference_solver.py writes them), else against
 the published mean over the full 10K set (Kool et al. 2019, Table 1: Concorde for TSP, LKH-3 for CVRP;
-marked approximate when fewer than 10,000 instances are scored).
+marked approximate when fewer than 10,000 instances are scored). With --files, each instance's cost is
+in the file's units and convention (TSPLIB's rounded EUC_2D), its gap against the optimum of
+`--optima` (data/optima.json: the published optima of the stored instances, data/README.md), and the
+mean gap is the mean of the instances' gaps. Bad input is one line and exit status 2.
 """
 
 import argparse
 import json
+import os
+import sys
 import time
 
 import torch
 
+from benchmarks.instances import read_instances
+from benchmarks.solve import MODES, best_solutions, solve_instances, trajectories_per_instance
 from common import (
+    ArgumentParser,
     AttentionModel,
-    check_tours,
-    dihedral8,
+    Progress,
     index_instances,
     instances_to,
     kool_dataset,
+    load_policy,
     make_env,
-    tour_cost,
 )
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # Mean optimal / near-optimal cost on Kool et al.'s 10K test sets (seed 1234), their Table 1.
 PUBLISHED_REFERENCE = {
@@ -40,40 +53,11 @@ PUBLISHED_REFERENCE = {
     "cvrp50": ("LKH-3", 10.38),
     "cvrp100": ("LKH-3", 15.65),
 }
-MODES = ["greedy", "multistart", "aug", "aug_multistart", "sample"]
 
 
-@torch.no_grad()
 def best_costs(policy: AttentionModel, instance: dict, mode: str, num_starts: int, num_samples: int) -> torch.Tensor:
-    """Best cost per instance (B,) under `mode`, every solution checked."""
-    env, batch = policy.env, instance["locs"].shape[0]
-    copies = 8 if mode.startswith("aug") else 1
-    if copies > 1:
-        instance = dihedral8(instance)
-    if mode == "sample":
-        out = policy.sample(instance, num_traj=num_samples, need_log_likelihood=False)
-    elif mode.endswith("multistart"):
-        out = policy.greedy(instance, num_traj=num_starts, multistart=True)
-    else:
-        out = policy.greedy(instance)
-    check_tours(env, instance, out.actions)
-    cost = tour_cost(env, instance, out.actions).min(dim=1).values  # (copies * B,) best trajectory
-    return cost.view(copies, batch).min(dim=0).values  # (B,) best transform
-
-
-def load_policy(path: str, device) -> AttentionModel:
-    checkpoint = torch.load(path, map_location=device, weights_only=True)
-    args = checkpoint["args"]
-    policy = AttentionModel(
-        make_env(args["env"]),
-        args["embed_dim"],
-        args["n_layers"],
-        args["n_heads"],
-        normalization=args["normalization"],
-        graph_context=args.get("graph_context", True),
-    )
-    policy.load_state_dict(checkpoint["model"])
-    return policy.to(device).eval()
+    """Best cost per instance (B,) under `mode`, every solution checked (benchmarks.solve.best_solutions)."""
+    return best_solutions(policy, instance, mode, num_starts, num_samples)[1]
 
 
 def gap_percent(mean_cost: float, env_name: str, size: int, reference) -> tuple:
@@ -87,10 +71,88 @@ def gap_percent(mean_cost: float, env_name: str, size: int, reference) -> tuple:
     return float("nan"), "no reference"
 
 
+def read_optima(path: str) -> dict:
+    """{instance name: optimum} from a JSON file of {name: value} or {group: {name: value}}."""
+    with open(path) as f:
+        data = json.load(f)
+    flat = {}
+    for key, value in data.items():
+        flat.update(value if isinstance(value, dict) else {key: value})
+    return {name: float(value) for name, value in flat.items()}
+
+
+def evaluate_files(parser, policy, opts) -> None:
+    """TSPLIB/CVRPLIB (or any instance files): per-instance cost and gap to the optimum, per mode."""
+    try:
+        instances = [inst for path in opts.files for inst in read_instances(path)]
+        default = os.path.join(ROOT, "data", "optima.json")
+        optima = read_optima(opts.optima or default) if opts.optima or os.path.exists(default) else {}
+    except (OSError, ValueError) as error:  # json.JSONDecodeError and InstanceError are ValueErrors
+        parser.error(str(error))
+    if {inst.problem for inst in instances} != {policy.env.problem}:
+        parser.error(f"the checkpoint is a {policy.env.problem.upper()} policy, the files hold other instances")
+    smallest = min(len(inst.coords) - (inst.problem == "cvrp") for inst in instances)
+    if not 0 <= opts.num_starts <= smallest:
+        parser.error(
+            f"--num-starts {opts.num_starts} is invalid for these files: expected 0 (every node) or 1..{smallest}"
+        )
+    costs = {}
+    for mode in opts.modes:
+        start = time.perf_counter()
+        results = solve_instances(
+            policy, instances, mode, opts.num_starts, opts.num_samples, opts.batch_size, opts.device
+        )
+        costs[mode] = [row["cost"] for row in results]
+        print(f"{mode}: {len(results)} instances in {time.perf_counter() - start:.1f}s", file=sys.stderr, flush=True)
+    rows = []
+    for i, inst in enumerate(instances):
+        optimum = optima.get(inst.name)
+        gaps = {m: 100 * (costs[m][i] / optimum - 1) if optimum else float("nan") for m in opts.modes}
+        rows.append(
+            {
+                "name": inst.name,
+                "nodes": len(inst.coords),
+                "optimum": optimum,
+                "costs": {m: costs[m][i] for m in opts.modes},
+                "gaps_percent": gaps,
+            }
+        )
+    mean_gap = {m: sum(r["gaps_percent"][m] for r in rows) / len(rows) for m in opts.modes}
+    if opts.json:
+        for row in rows:
+            print(json.dumps(row))
+        print(json.dumps({"mean_gap_percent": mean_gap, "instances": len(rows)}))
+        return
+    print(f"{opts.checkpoint} ({policy.env.name} policy): cost (gap to the published optimum)")
+    print("| instance | nodes | optimum | " + " | ".join(opts.modes) + " |\n|---|---|---|" + "---|" * len(opts.modes))
+    for row in rows:
+        cells = " | ".join(f"{row['costs'][m]:.0f} ({row['gaps_percent'][m]:.2f}%)" for m in opts.modes)
+        optimum = "-" if row["optimum"] is None else f"{row['optimum']:g}"
+        print(f"| {row['name']} | {row['nodes']} | {optimum} | {cells} |")
+    print("| mean gap | | | " + " | ".join(f"{mean_gap[m]:.2f}%" for m in opts.modes) + " |")
+
+
+def read_reference(parser, path: str, size: int) -> torch.Tensor:
+    try:
+        with open(path) as f:
+            reference = torch.tensor([float(c) for c in json.load(f)["costs"]], dtype=torch.float64)
+    except (OSError, ValueError, KeyError, TypeError) as error:  # JSONDecodeError is a ValueError
+        parser.error(
+            f"--reference {path}: cannot read it ({type(error).__name__}: {error}); expected JSON "
+            '{"costs": [...]} as benchmarks/reference_solver.py writes'
+        )
+    if len(reference) < size:
+        parser.error(f"--reference has {len(reference)} costs, fewer than --test-size {size}")
+    return reference
+
+
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("checkpoint", help="best.pt (or last.pt) of any of the five scripts")
+    parser.add_argument("--env", help="Kool's test set of this env (same problem, any size); default: the checkpoint's")
     parser.add_argument("--test-size", type=int, default=10_000, help="the first K of the 10K test instances")
+    parser.add_argument("--files", nargs="+", help="instance files (.tsp, .vrp, .pkl, .npz) instead of Kool's set")
+    parser.add_argument("--optima", help="with --files: JSON of optima by instance name (default: data/optima.json)")
     parser.add_argument("--modes", nargs="+", default=MODES, choices=MODES)
     parser.add_argument("--num-starts", type=int, default=0, help="multi-start N (0: every node / customer)")
     parser.add_argument("--num-samples", type=int, default=100, help="S for the sample mode")
@@ -99,42 +161,43 @@ def main():
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--json", action="store_true", help="one JSON line per mode instead of the table")
     opts = parser.parse_args()
-    device = torch.device(opts.device)
+    if opts.num_samples < 1 or opts.batch_size < 1:
+        parser.error(f"--num-samples {opts.num_samples} / --batch-size {opts.batch_size}: expected integers >= 1")
     try:
-        policy = load_policy(opts.checkpoint, device)
-    except (OSError, KeyError, RuntimeError) as error:
-        parser.error(f"cannot load {opts.checkpoint}: {error}")
-    env = policy.env
+        opts.device = torch.device(opts.device)
+        policy = load_policy(opts.checkpoint, opts.device)
+        env = make_env(opts.env) if opts.env else policy.env
+    except (ValueError, RuntimeError) as error:
+        parser.error(str(error))
+    if opts.files:
+        return evaluate_files(parser, policy, opts)
+    if env.problem != policy.env.problem:
+        parser.error(f"--env {env.name} is not a {policy.env.problem.upper()} env: the checkpoint is {policy.env.name}")
+    if not 1 <= opts.test_size <= 10_000:
+        parser.error(f"--test-size {opts.test_size} is invalid: expected 1..10000 (the first K of Kool's 10K test set)")
+    if not 0 <= opts.num_starts <= env.num_loc:
+        parser.error(f"--num-starts {opts.num_starts} is invalid for {env.name}: expected 0 (all) or 1..{env.num_loc}")
     num_starts = opts.num_starts or env.num_loc
-    if not 1 <= num_starts <= env.num_loc:
-        parser.error(f"--num-starts {opts.num_starts} is invalid for {env.name}: expected 1..{env.num_loc}")
     data = kool_dataset(env, "test", opts.test_size)
-    reference = None
-    if opts.reference:
-        with open(opts.reference) as f:
-            reference = torch.tensor(json.load(f)["costs"], dtype=torch.float64)
-        if len(reference) < opts.test_size:
-            parser.error(f"--reference has {len(reference)} costs, fewer than --test-size {opts.test_size}")
+    reference = read_reference(parser, opts.reference, opts.test_size) if opts.reference else None
     rows = []
     for mode in opts.modes:
-        per_instance = {
-            "greedy": 1,
-            "multistart": num_starts,
-            "aug": 8,
-            "aug_multistart": 8 * num_starts,
-            "sample": opts.num_samples,
-        }[mode]
+        per_instance = trajectories_per_instance(mode, env.num_loc, num_starts, opts.num_samples)
         batch_size = max(1, 4 * opts.batch_size // per_instance)
-        start, costs = time.perf_counter(), []
+        start, costs, done = time.perf_counter(), [], 0
+        progress = Progress(mode, opts.test_size, file=sys.stderr)
         for begin in range(0, opts.test_size, batch_size):
-            batch = instances_to(index_instances(data, slice(begin, begin + batch_size)), device)
+            batch = instances_to(index_instances(data, slice(begin, begin + batch_size)), opts.device)
             costs.append(best_costs(policy, batch, mode, num_starts, opts.num_samples).cpu())
+            done += len(costs[-1])
+            progress.update(done, torch.cat(costs).double().mean().item(), unit="instance")
         seconds = time.perf_counter() - start
         mean_cost = torch.cat(costs).double().mean().item()
         gap, against = gap_percent(mean_cost, env.name, opts.test_size, reference)
         rows.append(
             {
                 "checkpoint": opts.checkpoint,
+                "trained_on": policy.env.name,
                 "env": env.name,
                 "mode": mode,
                 "trajectories": per_instance,
@@ -150,7 +213,8 @@ def main():
             print(json.dumps(row))
         return
     print(
-        f"{opts.checkpoint}: {env.name}, first {opts.test_size} of Kool's test set, gap against {rows[0]['gap_against']}"
+        f"{opts.checkpoint} ({policy.env.name} policy): {env.name}, first {opts.test_size} of Kool's test set, "
+        f"gap against {rows[0]['gap_against']}"
     )
     print("| mode | trajectories per instance | mean cost | gap | instances/s |\n|---|---|---|---|---|")
     for row in rows:

@@ -26,7 +26,7 @@ import subprocess
 import sys
 from typing import NamedTuple
 
-from common import run_folder_holder
+from common import ArgumentParser, run_folder_holder
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ALGOS = ["reinforce", "pomo", "grpo", "p3o", "ppo"]
@@ -128,7 +128,7 @@ def command(root: str, run: Run, scale: str, rl4co: bool = False):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--root", default=None, help="where the run folders go (default runs/grid or runs/grid_cpu)")
     parser.add_argument("--scale", choices=sorted(SCALES), default="paper")
     parser.add_argument("--only", nargs="*", default=[], help="filters like algo=grpo,pomo env=tsp100 seed=42")

@@ -25,6 +25,8 @@ import torch
 
 import common
 
+from common import ArgumentParser
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -81,7 +83,7 @@ def sampled_and_updated_log_likelihoods(script: str, run_dir: str, *flags: str) 
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--script", default="grpo.py", choices=["grpo.py", "p3o.py", "ppo.py"])
     parser.add_argument("--env", default="tsp50")
     parser.add_argument("--flags", default="", help="more flags for the script, e.g. --flags=--rl4co")

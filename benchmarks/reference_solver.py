@@ -22,7 +22,7 @@ import time
 import numpy as np
 import torch
 
-from common import check_tours, kool_dataset, make_env, tour_cost
+from common import ArgumentParser, check_tours, kool_dataset, make_env, tour_cost
 
 ELKAI_SCALE = 1e6  # elkai works on integer distances
 
@@ -57,7 +57,7 @@ def solve_cvrp(locs: np.ndarray, demand_units: np.ndarray, capacity: float, time
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", required=True, help="tsp<N> or cvrp<N>")
     parser.add_argument("--size", type=int, default=100, help="the first K test instances")
     parser.add_argument("--out", required=True, help="JSON cache file (extended if it exists)")

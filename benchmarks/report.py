@@ -32,7 +32,7 @@ from collections import defaultdict
 
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from common import run_folder_holder
+from common import ArgumentParser, run_folder_holder
 
 ORDER = ["grpo", "p3o", "pomo", "reinforce", "ppo"]
 # "Baseline-Free Policy Optimization for NCO", Table 1 (mean, std over 2 seeds, 100 epochs, 10K greedy).
@@ -396,7 +396,7 @@ def figures(runs, out_dir, envs):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("root", help="folder with the run folders (e.g. runs/grid)")
     parser.add_argument("--out", help="output folder (default: the root)")
     opts = parser.parse_args()

@@ -13,11 +13,11 @@ import time
 
 import torch
 
-from common import AttentionModel, evaluate, generate, kool_dataset, make_env, tour_cost
+from common import ArgumentParser, AttentionModel, evaluate, generate, kool_dataset, make_env, tour_cost
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="tsp50")
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--n-layers", type=int, default=6)

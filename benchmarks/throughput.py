@@ -26,7 +26,7 @@ import time
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from common import AttentionModel, evaluate, generate, kool_dataset, make_env
+from common import ArgumentParser, AttentionModel, evaluate, generate, kool_dataset, make_env
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 UPDATES_PER_BATCH = {"reinforce": 1, "pomo": 1, "grpo": 8, "p3o": 8, "ppo": 8}
@@ -110,7 +110,7 @@ def time_eval_and_encoder(env_name, opts, device):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algos", nargs="+", default=list(UPDATES_PER_BATCH), choices=list(UPDATES_PER_BATCH))
     parser.add_argument("--envs", nargs="+", default=["tsp50", "tsp100", "cvrp50", "cvrp100"])
     parser.add_argument("--batches", type=int, default=6, help="training batches per case (one epoch)")

@@ -43,7 +43,7 @@ import time
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from common import AttentionModel, evaluate, generate, make_env
+from common import ArgumentParser, AttentionModel, evaluate, generate, make_env
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -270,7 +270,7 @@ def encoder_seconds(env_name, opts):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", nargs="+", default=["tsp50", "cvrp50"])
     parser.add_argument(
         "--algos", nargs="*", default=["reinforce", "pomo", "ppo"], choices=["reinforce", "pomo", "ppo"]

@@ -408,7 +408,7 @@ def test_pomo_with_every_node_as_a_start(tmp_path, env):
 
 
 def test_pomo_rl4co_takes_rl4cos_pomo_defaults_and_the_papers_four_starts(tmp_path):
-    from benchmarks.evaluate import load_policy
+    from common import load_policy
 
     _, run_path = run_in_process("pomo.py", tmp_path, "--env", "tsp10", *TINY, "--rl4co")
     result, _, best, _ = read_run(run_path)

@@ -12,9 +12,9 @@ from torch.utils.tensorboard import SummaryWriter
 
 from benchmarks import grid as grid_module
 from benchmarks import report as report_module
-from benchmarks.evaluate import best_costs, dihedral8, gap_percent
+from benchmarks.evaluate import best_costs, gap_percent
 from benchmarks.report import main as report_main
-from common import AttentionModel, check_tours, evaluate, generate, make_env, tour_cost
+from common import AttentionModel, check_tours, dihedral8, evaluate, generate, make_env, tour_cost
 from helpers import ROOT, TINY, hold_lock, run_in_process
 
 

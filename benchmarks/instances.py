@@ -1,0 +1,380 @@
+"""Instance files in and out: Kool et al.'s pickles, RL4CO's .npz, TSPLIB .tsp and CVRPLIB .vrp.
+
+    from benchmarks.instances import read_instances, to_batch, file_cost
+    instances = read_instances("data/tsplib/berlin52.tsp")      # a list of FileInstance
+    batch = to_batch(instances)                                  # the policy's input, unit square
+
+Every reader returns FileInstance records that keep the file's own units and node numbering, so a
+solution found on the scaled copy is reported the way the file's community reports it:
+- `coords` (nodes, 2) and `demand` (nodes,) in the file's units, CVRP depot first;
+- `node_ids`: the file's number of each row (TSPLIB/CVRPLIB: the ids of NODE_COORD_SECTION;
+  pickles and .npz: 0..n-1 for TSP, 0 = depot and 1..n the customers for CVRP, as Kool's code);
+- `distance`: "EUC_2D" (TSPLIB's nint of each edge, the convention of the published optima),
+  "CEIL_2D", or "float" (plain Euclidean, for the pickles and .npz).
+The policy sees the coordinates moved into the unit square with one factor for both axes (an
+isometry up to scale, so tours are unchanged; files already in [0, 1] are left as they are) and
+demands divided by the capacity. The formats:
+- Kool's pickle: TSP, a list of instances, each a list of [x, y]; CVRP, a list of tuples
+  (depot [x, y], customers [[x, y], ...], demands [d, ...], capacity). Read with an unpickler that
+  refuses every class, so a file cannot run code: these files hold plain lists.
+- RL4CO's .npz: TSP {"locs": (N, n, 2)}; CVRP {"depot": (N, 2), "locs": (N, n, 2), "demand":
+  (N, n), "capacity": (N,) or a scalar}, demands in units (rl4co.data.generate_data).
+- TSPLIB .tsp (TYPE TSP) and CVRPLIB .vrp (TYPE CVRP): "KEY : VALUE" header lines, then
+  NODE_COORD_SECTION, DEMAND_SECTION, DEPOT_SECTION (ids ended by -1), EOF. EUC_2D or CEIL_2D.
+A malformed file is an InstanceError (a ValueError) naming the file and, for text files, the line.
+"""
+
+import math
+import os
+import pickle
+from typing import NamedTuple, Optional
+
+import numpy as np
+import torch
+
+
+class InstanceError(ValueError):
+    pass
+
+
+class FileInstance(NamedTuple):
+    name: str  # TSPLIB NAME, or "<file stem>[i]" for the i-th instance of a pickle or .npz
+    problem: str  # "tsp" or "cvrp"
+    coords: np.ndarray  # (nodes, 2) float64, file units; CVRP: the depot first
+    demand: Optional[np.ndarray]  # (nodes,) float64, file units, the depot's 0 first; None for TSP
+    capacity: Optional[float]
+    node_ids: list  # the file's number of each row
+    distance: str  # "EUC_2D", "CEIL_2D" or "float"
+    source: str  # the file it came from
+
+
+def check_instance_values(inst: FileInstance, where: str) -> None:
+    """InstanceError for values no solver can use: NaN or infinite coordinates, fewer than 2 nodes,
+    negative demands, a demand above the capacity (no route could serve it)."""
+    if len(inst.coords) < 2:
+        raise InstanceError(f"{where}: {len(inst.coords)} node(s), expected at least 2")
+    if not np.isfinite(inst.coords).all():
+        row = int(np.nonzero(~np.isfinite(inst.coords).all(1))[0][0])
+        raise InstanceError(
+            f"{where}: node {inst.node_ids[row]} has a non-finite coordinate {inst.coords[row].tolist()}"
+        )
+    if inst.problem == "cvrp":
+        if not (math.isfinite(inst.capacity) and inst.capacity > 0):
+            raise InstanceError(f"{where}: capacity {inst.capacity} is invalid: expected a number > 0")
+        demand = inst.demand[1:]
+        bad = np.nonzero(~np.isfinite(demand) | (demand < 0) | (demand > inst.capacity))[0]
+        if len(bad):
+            node = inst.node_ids[int(bad[0]) + 1]
+            raise InstanceError(
+                f"{where}: customer {node} has demand {demand[bad[0]]:g}: expected 0..capacity {inst.capacity:g}"
+            )
+
+
+# -- readers --------------------------------------------------------------------------------------
+
+
+def read_instances(path: str) -> list:
+    """The instances of one file, by its extension: .pkl/.pickle, .npz, .tsp, .vrp."""
+    if not os.path.isfile(path):
+        raise InstanceError(f"{path}: no such file")
+    ext = os.path.splitext(path)[1].lower()
+    readers = {".pkl": read_pickle, ".pickle": read_pickle, ".npz": read_npz, ".tsp": read_tsplib, ".vrp": read_tsplib}
+    if ext not in readers:
+        raise InstanceError(f"{path}: unknown extension {ext!r}: expected .pkl, .pickle, .npz, .tsp or .vrp")
+    instances = readers[ext](path)
+    for index, inst in enumerate(instances):
+        check_instance_values(inst, path if ext in (".tsp", ".vrp") else f"{path}, instance {index}")
+    return instances
+
+
+class _ListsOnly(pickle.Unpickler):
+    def find_class(self, module, name):
+        raise InstanceError(
+            f"holds a Python object ({module}.{name}): Kool's format is plain lists (tolist()), read with no classes"
+        )
+
+
+def _stem(path: str) -> str:
+    return os.path.splitext(os.path.basename(path))[0]
+
+
+def read_pickle(path: str) -> list:
+    try:
+        with open(path, "rb") as f:
+            data = _ListsOnly(f).load()
+    except InstanceError as error:
+        raise InstanceError(f"{path} {error}") from None
+    except Exception as error:
+        raise InstanceError(f"{path}: not a readable pickle ({type(error).__name__}: {error})") from None
+    if not isinstance(data, (list, tuple)) or not data:
+        raise InstanceError(f"{path}: expected a non-empty list of instances, got {type(data).__name__}")
+    instances = []
+    for i, item in enumerate(data):
+        where = f"{path}, instance {i}"
+        try:
+            if isinstance(item, tuple) or (len(item) == 4 and np.ndim(item[0]) == 1 and np.ndim(item[1]) == 2):
+                depot, customers, demand, capacity = item  # Kool's CVRP tuple
+                coords = np.vstack([np.asarray(depot, float)[None], np.asarray(customers, float)])
+                demand = np.concatenate([[0.0], np.asarray(demand, float)])
+                inst = FileInstance(
+                    f"{_stem(path)}[{i}]",
+                    "cvrp",
+                    coords,
+                    demand,
+                    float(capacity),
+                    list(range(len(coords))),
+                    "float",
+                    path,
+                )
+            else:
+                coords = np.asarray(item, float)
+                inst = FileInstance(
+                    f"{_stem(path)}[{i}]", "tsp", coords, None, None, list(range(len(coords))), "float", path
+                )
+        except (TypeError, ValueError) as error:
+            raise InstanceError(
+                f"{where}: expected a list of [x, y] (TSP) or (depot, customers, demands, capacity) (CVRP) ({error})"
+            ) from None
+        _check_shapes(inst, where)
+        instances.append(inst)
+    if len({inst.problem for inst in instances}) > 1:
+        raise InstanceError(f"{path}: mixes TSP and CVRP instances")
+    return instances
+
+
+def _check_shapes(inst: FileInstance, where: str) -> None:
+    if inst.coords.ndim != 2 or inst.coords.shape[1] != 2:
+        raise InstanceError(f"{where}: coordinates must be (nodes, 2), got shape {inst.coords.shape}")
+    if inst.problem == "cvrp" and inst.demand.shape != (len(inst.coords),):
+        raise InstanceError(
+            f"{where}: {len(inst.coords) - 1} customers but {len(inst.demand) - 1} demands: expected one per customer"
+        )
+
+
+def read_npz(path: str) -> list:
+    try:
+        data = dict(np.load(path, allow_pickle=False))
+    except Exception as error:
+        raise InstanceError(f"{path}: not a readable .npz ({type(error).__name__}: {error})") from None
+    if "locs" not in data:
+        raise InstanceError(
+            f"{path}: no 'locs' array: expected RL4CO's keys (locs; CVRP: depot, locs, demand, capacity)"
+        )
+    locs = np.asarray(data["locs"], float)
+    if locs.ndim == 2:
+        locs = locs[None]  # one instance
+    problem = "cvrp" if "demand" in data else "tsp"
+    instances = []
+    for i in range(len(locs)):
+        where = f"{path}, instance {i}"
+        if problem == "tsp":
+            inst = FileInstance(
+                f"{_stem(path)}[{i}]", "tsp", locs[i], None, None, list(range(locs.shape[1])), "float", path
+            )
+        else:
+            if "depot" not in data or "capacity" not in data:
+                raise InstanceError(f"{path}: a CVRP .npz needs 'depot' and 'capacity' beside 'locs' and 'demand'")
+            depot = np.asarray(data["depot"], float).reshape(-1, 2)
+            demand = np.asarray(data["demand"], float).reshape(len(locs), -1)
+            capacity = np.broadcast_to(np.asarray(data["capacity"], float).reshape(-1), (len(locs),))
+            coords = np.vstack([depot[i][None], locs[i]])
+            inst = FileInstance(
+                f"{_stem(path)}[{i}]",
+                "cvrp",
+                coords,
+                np.concatenate([[0.0], demand[i]]),
+                float(capacity[i]),
+                list(range(len(coords))),
+                "float",
+                path,
+            )
+        _check_shapes(inst, where)
+        instances.append(inst)
+    return instances
+
+
+SECTIONS = ("NODE_COORD_SECTION", "DEMAND_SECTION", "DEPOT_SECTION")
+DISTANCES = ("EUC_2D", "CEIL_2D")
+
+
+def read_tsplib(path: str) -> list:
+    """One TSPLIB .tsp (TYPE TSP) or CVRPLIB .vrp (TYPE CVRP) instance."""
+    header, rows, section = {}, {name: [] for name in SECTIONS}, None
+    with open(path, errors="replace") as f:
+        lines = f.read().splitlines()
+    for number, raw in enumerate(lines, 1):
+        line, where = raw.strip(), f"{path}:{number}"
+        if not line:
+            continue
+        if line == "EOF":
+            break
+        first, key = line.split()[0].rstrip(":"), line.split(":", 1)[0].strip()
+        if first.endswith("_SECTION"):
+            if first not in SECTIONS:
+                raise InstanceError(f"{where}: section {first} is not supported: expected one of {', '.join(SECTIONS)}")
+            section = first
+        elif ":" in line and key.replace("_", "").isalpha():  # KEY : VALUE, or KEY: VALUE
+            header[key.upper()], section = line.split(":", 1)[1].strip(), None
+        elif section is None:
+            raise InstanceError(f"{where}: expected a KEY : VALUE line or a *_SECTION, got {raw!r}")
+        else:
+            try:
+                values = [float(token) for token in line.split()]
+            except ValueError:
+                raise InstanceError(f"{where}: expected numbers in {section}, got {raw!r}") from None
+            width = {"NODE_COORD_SECTION": 3, "DEMAND_SECTION": 2, "DEPOT_SECTION": 1}[section]
+            if len(values) != width:
+                raise InstanceError(f"{where}: expected {width} numbers per line in {section}, got {raw!r}")
+            rows[section].append((number, values))
+    name = header.get("NAME", _stem(path))
+    kind = header.get("TYPE", "").split()[0].upper() if header.get("TYPE") else ""
+    if kind not in ("TSP", "CVRP"):
+        raise InstanceError(f"{path}: TYPE {header.get('TYPE')!r} is not supported: expected TSP or CVRP")
+    distance = header.get("EDGE_WEIGHT_TYPE", "").upper()
+    if distance not in DISTANCES:
+        raise InstanceError(
+            f"{path}: EDGE_WEIGHT_TYPE {header.get('EDGE_WEIGHT_TYPE')!r} is not supported: expected {' or '.join(DISTANCES)}"
+        )
+    try:
+        dimension = int(header["DIMENSION"])
+    except (KeyError, ValueError):
+        raise InstanceError(f"{path}: DIMENSION {header.get('DIMENSION')!r} is invalid: expected an integer") from None
+    nodes = rows["NODE_COORD_SECTION"]
+    if len(nodes) != dimension:
+        raise InstanceError(f"{path}: DIMENSION is {dimension} but NODE_COORD_SECTION has {len(nodes)} nodes")
+    ids, seen = [int(values[0]) for _, values in nodes], set()
+    for (number, _), node in zip(nodes, ids):
+        if node in seen:
+            raise InstanceError(f"{path}:{number}: node {node} appears twice in NODE_COORD_SECTION")
+        seen.add(node)
+    coords = np.array([values[1:] for _, values in nodes], dtype=float)
+    if kind == "TSP":
+        return [FileInstance(name, "tsp", coords, None, None, ids, distance, path)]
+    try:
+        capacity = float(header["CAPACITY"])
+    except (KeyError, ValueError):
+        raise InstanceError(f"{path}: CAPACITY {header.get('CAPACITY')!r} is invalid: expected a number") from None
+    demand_of = {}
+    for number, (node, demand) in rows["DEMAND_SECTION"]:
+        if int(node) not in ids:
+            raise InstanceError(f"{path}:{number}: demand of node {int(node)}, which NODE_COORD_SECTION does not have")
+        demand_of[int(node)] = demand
+    if len(demand_of) != dimension:
+        raise InstanceError(f"{path}: DEMAND_SECTION gives {len(demand_of)} demands for {dimension} nodes")
+    depots = [int(values[0]) for _, values in rows["DEPOT_SECTION"] if values[0] != -1]
+    if len(depots) != 1 or depots[0] not in ids:
+        raise InstanceError(f"{path}: DEPOT_SECTION lists {depots}: expected exactly one depot among the node ids")
+    if demand_of[depots[0]] != 0:
+        raise InstanceError(f"{path}: the depot {depots[0]} has demand {demand_of[depots[0]]:g}: expected 0")
+    order = [ids.index(depots[0])] + [i for i in range(dimension) if ids[i] != depots[0]]  # the depot first
+    ids = [ids[i] for i in order]
+    demand = np.array([demand_of[node] for node in ids], dtype=float)
+    return [FileInstance(name, "cvrp", coords[order], demand, capacity, ids, distance, path)]
+
+
+# -- the policy's view: unit square, demands in units of capacity -----------------------------------
+
+
+def unit_square(coords: np.ndarray) -> np.ndarray:
+    """Coordinates moved into [0, 1]^2 with one factor for both axes; already there: unchanged."""
+    if coords.min() >= 0 and coords.max() <= 1:
+        return coords
+    low = coords.min(0)
+    span = (coords.max(0) - low).max()
+    return (coords - low) / (span if span > 0 else 1.0)
+
+
+def to_batch(instances: list, device="cpu") -> dict:
+    """Instances of one problem and one size -> the policy's batch dict (float32, unit square)."""
+    sizes = {len(inst.coords) for inst in instances}
+    if len(sizes) != 1:
+        raise ValueError(f"to_batch needs instances of one size, got sizes {sorted(sizes)}: group them first")
+    locs = torch.tensor(np.stack([unit_square(inst.coords) for inst in instances]), dtype=torch.float32)
+    if instances[0].problem == "tsp":
+        return {"locs": locs.to(device)}
+    demand = np.stack([inst.demand / inst.capacity for inst in instances])
+    return {"locs": locs.to(device), "demand": torch.tensor(demand, dtype=torch.float32, device=device)}
+
+
+def edge_lengths(inst: FileInstance, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Lengths of the edges between rows a and b in the file's convention."""
+    length = np.linalg.norm(inst.coords[a] - inst.coords[b], axis=-1)
+    if inst.distance == "EUC_2D":
+        return np.floor(length + 0.5)  # TSPLIB's nint
+    if inst.distance == "CEIL_2D":
+        return np.ceil(length)
+    return length
+
+
+def file_cost(inst: FileInstance, actions) -> float:
+    """Cost in the file's units of a solution given as row indices: a TSP tour (closed), or a CVRP
+    action sequence (0 = back to the depot; routes start and end at the depot)."""
+    rows = np.asarray(actions, dtype=int)
+    if inst.problem == "cvrp":
+        rows = np.concatenate([[0], rows, [0]])
+    return float(edge_lengths(inst, rows, np.roll(rows, -1)).sum())
+
+
+def solution_in_file_ids(inst: FileInstance, actions) -> list:
+    """TSP: the tour as the file's node ids; CVRP: the routes, each a list of customer ids."""
+    rows = [int(a) for a in actions]
+    if inst.problem == "tsp":
+        return [inst.node_ids[r] for r in rows]
+    routes, route = [], []
+    for r in rows + [0]:
+        if r == 0:
+            if route:
+                routes.append(route)
+            route = []
+        else:
+            route.append(inst.node_ids[r])
+    return routes
+
+
+# -- writers (round trips, and conversion between formats) ------------------------------------------
+
+
+def write_tsplib(path: str, inst: FileInstance) -> None:
+    """.tsp for TSP, .vrp for CVRP; float coordinates written exactly (repr)."""
+    kind = "TSP" if inst.problem == "tsp" else "CVRP"
+    distance = inst.distance if inst.distance in DISTANCES else "EUC_2D"
+    lines = [
+        f"NAME : {inst.name}",
+        f"TYPE : {kind}",
+        f"DIMENSION : {len(inst.coords)}",
+        f"EDGE_WEIGHT_TYPE : {distance}",
+    ]
+    if kind == "CVRP":
+        lines.append(f"CAPACITY : {inst.capacity:g}")
+    lines.append("NODE_COORD_SECTION")
+    lines += [f"{node} {x!r} {y!r}" for node, (x, y) in zip(inst.node_ids, inst.coords.tolist())]
+    if kind == "CVRP":
+        lines.append("DEMAND_SECTION")
+        lines += [f"{node} {d:g}" for node, d in zip(inst.node_ids, inst.demand.tolist())]
+        lines += ["DEPOT_SECTION", f"{inst.node_ids[0]}", "-1"]
+    with open(path, "w") as f:
+        f.write("\n".join(lines + ["EOF"]) + "\n")
+
+
+def write_pickle(path: str, instances: list) -> None:
+    """Kool's format: plain lists (and tuples for CVRP)."""
+    if instances[0].problem == "tsp":
+        data = [inst.coords.tolist() for inst in instances]
+    else:
+        data = [
+            (inst.coords[0].tolist(), inst.coords[1:].tolist(), inst.demand[1:].tolist(), inst.capacity)
+            for inst in instances
+        ]
+    with open(path, "wb") as f:
+        pickle.dump(data, f)
+
+
+def write_npz(path: str, instances: list) -> None:
+    """RL4CO's keys; instances of one size."""
+    coords = np.stack([inst.coords for inst in instances])
+    if instances[0].problem == "tsp":
+        np.savez(path, locs=coords)
+    else:
+        demand = np.stack([inst.demand[1:] for inst in instances])
+        capacity = np.array([inst.capacity for inst in instances])
+        np.savez(path, depot=coords[:, 0], locs=coords[:, 1:], demand=demand, capacity=capacity)

@@ -1,0 +1,432 @@
+"""Using a trained policy: load_policy at any size, the instance formats, solve and evaluate on files,
+the published optima of the stored TSPLIB/CVRPLIB instances, live progress, and bad input."""
+
+import json
+import os
+import re
+import pickle
+import runpy
+import sys
+import types
+
+import numpy as np
+import pytest
+import torch
+
+import common
+from benchmarks import evaluate as evaluate_module
+from benchmarks import solve as solve_module
+from benchmarks.instances import (
+    FileInstance,
+    InstanceError,
+    file_cost,
+    read_instances,
+    solution_in_file_ids,
+    to_batch,
+    unit_square,
+    write_npz,
+    write_pickle,
+    write_tsplib,
+)
+from common import AttentionModel, Progress, check_tours, load_policy, make_env, tour_cost
+from tests.helpers import ROOT, TINY, exit_in_process, run_in_process
+
+DATA = os.path.join(ROOT, "data")
+with open(os.path.join(DATA, "optima.json")) as f:
+    OPTIMA = json.load(f)
+
+
+def save_checkpoint(path, env_name, seed=0, **changes):
+    """A best.pt as the scripts write it, of a small untrained AM."""
+    torch.manual_seed(seed)
+    policy = AttentionModel(make_env(env_name), embed_dim=32, n_layers=2, n_heads=4)
+    args = {"env": env_name, "embed_dim": 32, "n_layers": 2, "n_heads": 4, "normalization": "batch", **changes}
+    torch.save({"model": policy.state_dict(), "args": args, "script": "pomo.py", "epoch": 0}, path)
+    return str(path)
+
+
+def random_instances(problem, count, nodes, seed=0, scale=1.0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(count):
+        coords = rng.uniform(size=(nodes, 2)) * scale
+        if problem == "tsp":
+            out.append(FileInstance(f"r{i}", "tsp", coords, None, None, list(range(nodes)), "float", "mem"))
+        else:
+            demand = np.concatenate([[0.0], rng.integers(1, 10, nodes - 1).astype(float)])
+            out.append(FileInstance(f"r{i}", "cvrp", coords, demand, 30.0, list(range(nodes)), "float", "mem"))
+    return out
+
+
+# -- load_policy -------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name, size", [("tsp10", 30), ("cvrp10", 25)])
+def test_a_checkpoint_solves_instances_of_another_size_with_whole_tours(tmp_path, name, size):
+    policy = load_policy(save_checkpoint(tmp_path / "best.pt", name), "cpu")
+    assert not policy.training
+    env = make_env(f"{name[:-2]}{size}")
+    instance = common.generate(env, 5, "cpu", torch.Generator().manual_seed(0))
+    with torch.inference_mode():
+        for out in (
+            policy.greedy(instance),
+            policy.sample(instance, num_traj=3, need_log_likelihood=False),
+            policy.greedy(instance, num_traj=size, multistart=True),
+        ):
+            check_tours(env, instance, out.actions)  # every node (customer) exactly once: no partial tour
+            if env.problem == "tsp":
+                assert out.actions.shape[-1] == size
+        with pytest.raises(ValueError, match=f"{size + 1} start nodes requested but the instances have only {size}"):
+            policy.greedy(instance, num_traj=size + 1, multistart=True)
+
+
+def test_load_policy_refuses_wrong_data_and_wrong_files(tmp_path):
+    tsp, cvrp = load_policy(save_checkpoint(tmp_path / "t.pt", "tsp10"), "cpu"), None
+    cvrp = load_policy(save_checkpoint(tmp_path / "c.pt", "cvrp10"), "cpu")
+    tsp_data = {"locs": torch.rand(2, 10, 2)}
+    cvrp_data = common.generate(make_env("cvrp10"), 2, "cpu", torch.Generator().manual_seed(0))
+    with torch.inference_mode():
+        with pytest.raises(ValueError, match="CVRP policy got instances without demands"):
+            cvrp.greedy(tsp_data)
+        with pytest.raises(ValueError, match="TSP policy got CVRP instances"):
+            tsp.greedy(cvrp_data)
+        with pytest.raises(ValueError, match=r"must be \(batch, nodes, 2\) coordinates, got \(2, 10, 3\)"):
+            tsp.greedy({"locs": torch.rand(2, 10, 3)})
+        with pytest.raises(ValueError, match="'demand' must be"):
+            cvrp.greedy({"locs": cvrp_data["locs"], "demand": cvrp_data["demand"][:, 1:]})
+        with pytest.raises(ValueError, match="expected at least 2"):
+            tsp.greedy({"locs": torch.rand(2, 1, 2)})
+    text = tmp_path / "notes.txt"
+    text.write_text("not a checkpoint")
+    with pytest.raises(ValueError, match="notes.txt is not a checkpoint of the five scripts"):
+        load_policy(str(text))
+    torch.save({"weights": 1}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="expected 'model' and 'args'"):
+        load_policy(str(tmp_path / "other.pt"))
+    with pytest.raises(ValueError, match="weights do not fit"):
+        load_policy(save_checkpoint(tmp_path / "bad.pt", "tsp10", n_layers=3))
+    with pytest.raises(ValueError, match="is not a file"):
+        load_policy(str(tmp_path / "missing.pt"))
+
+
+# -- file formats ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("problem", ["tsp", "cvrp"])
+@pytest.mark.parametrize("ext", [".tsp", ".pkl", ".npz"])
+def test_file_formats_round_trip(tmp_path, problem, ext):
+    instances = random_instances(problem, 3, 12, scale=1.0 if ext != ".tsp" else 1000.0)
+    if ext == ".tsp":
+        ext = ".tsp" if problem == "tsp" else ".vrp"
+        paths = [str(tmp_path / f"{inst.name}{ext}") for inst in instances]
+        for path, inst in zip(paths, instances):
+            write_tsplib(path, inst._replace(distance="EUC_2D"))
+        back = [inst for path in paths for inst in read_instances(path)]
+    else:
+        path = str(tmp_path / f"set{ext}")
+        (write_pickle if ext == ".pkl" else write_npz)(path, instances)
+        back = read_instances(path)
+    assert len(back) == 3
+    for a, b in zip(instances, back):
+        assert b.problem == problem and np.array_equal(a.coords, b.coords) and b.node_ids == a.node_ids
+        if problem == "cvrp":
+            assert np.array_equal(a.demand, b.demand) and a.capacity == b.capacity
+    batch = to_batch(back)
+    assert batch["locs"].min() >= 0 and batch["locs"].max() <= 1
+
+
+def test_kool_pickles_are_read_as_kool_writes_them(tmp_path):
+    """Kool's generate_data.py: TSP a list of lists of [x, y]; CVRP list(zip(depot, loc, demand, capacity))."""
+    rng = np.random.default_rng(0)
+    tsp = rng.uniform(size=(4, 7, 2)).tolist()
+    cvrp = list(zip(rng.uniform(size=(4, 2)).tolist(), rng.uniform(size=(4, 7, 2)).tolist(),
+                    rng.integers(1, 10, (4, 7)).tolist(), np.full(4, 20.0).tolist()))  # fmt: skip
+    for name, data in (("tsp.pkl", tsp), ("cvrp.pkl", cvrp)):
+        with open(tmp_path / name, "wb") as f:
+            pickle.dump(data, f)
+    t, c = read_instances(str(tmp_path / "tsp.pkl")), read_instances(str(tmp_path / "cvrp.pkl"))
+    assert [i.problem for i in t + c] == ["tsp"] * 4 + ["cvrp"] * 4
+    assert np.array_equal(t[2].coords, np.array(tsp[2]))
+    assert np.array_equal(c[1].coords[0], cvrp[1][0]) and np.array_equal(c[1].demand[1:], cvrp[1][2])
+    # Kool's instances are already in the unit square: the policy sees them unchanged, as in Kool's eval.py.
+    assert torch.equal(to_batch(t)["locs"], torch.tensor(tsp, dtype=torch.float32))
+    assert torch.allclose(to_batch(c)["demand"][:, 1:], torch.tensor(np.array([x[2] for x in cvrp]) / 20.0).float())
+
+
+def test_unit_square_uses_one_factor_for_both_axes():
+    coords = np.array([[10.0, 100.0], [30.0, 140.0], [20.0, 110.0]])
+    scaled = unit_square(coords)
+    assert scaled.min(0).tolist() == [0.0, 0.0] and scaled.max() == 1.0
+    # Distances shrink by one factor (the larger span, 40), so tours and their order of lengths stay.
+    assert np.allclose(np.linalg.norm(scaled[0] - scaled[1]) * 40, np.linalg.norm(coords[0] - coords[1]))
+
+
+def read_opt_tour(path):
+    ids, on = [], False
+    with open(path) as f:
+        for line in f:
+            line = line.strip()
+            if line == "TOUR_SECTION":
+                on = True
+            elif on:
+                for token in line.split():
+                    if int(token) == -1:
+                        return ids
+                    ids.append(int(token))
+    return ids
+
+
+def opt_tours():
+    folder = os.path.join(DATA, "tsplib")
+    return sorted(f[: -len(".opt.tour")] for f in os.listdir(folder) if f.endswith(".opt.tour"))
+
+
+@pytest.mark.parametrize("name", opt_tours())
+def test_real_tsplib_optimal_tours_cost_the_published_optimum(name):
+    """The parser and TSPLIB's nint EUC_2D convention give the published optimum for its tour."""
+    (inst,) = read_instances(os.path.join(DATA, "tsplib", f"{name}.tsp"))
+    assert inst.distance == "EUC_2D" and len(inst.coords) == int("".join(c for c in name if c.isdigit()))
+    tour = read_opt_tour(os.path.join(DATA, "tsplib", f"{name}.opt.tour"))
+    rows = [inst.node_ids.index(node) for node in tour]
+    assert sorted(rows) == list(range(len(inst.coords)))
+    assert file_cost(inst, rows) == OPTIMA["tsplib"][name]
+
+
+def read_sol(path):
+    routes, cost = [], None
+    with open(path) as f:
+        for line in f:
+            if line.startswith("Route"):
+                routes.append([int(t) for t in line.split(":", 1)[1].split()])
+            elif line.lower().startswith("cost"):
+                cost = float(line.split()[1])
+    return routes, cost
+
+
+def sol_files():
+    folder = os.path.join(DATA, "cvrplib")
+    return sorted(f[: -len(".sol")] for f in os.listdir(folder) if f.endswith(".sol"))
+
+
+@pytest.mark.parametrize("name", sol_files())
+def test_real_cvrplib_optimal_solutions_cost_the_published_optimum(name):
+    (inst,) = read_instances(os.path.join(DATA, "cvrplib", f"{name}.vrp"))
+    assert inst.node_ids[0] == 1 and inst.distance == "EUC_2D"  # the depot first
+    routes, cost = read_sol(os.path.join(DATA, "cvrplib", f"{name}.sol"))
+    # CVRPLIB's .sol numbers customers 1..n with the depot as 0, i.e. node id - 1.
+    actions = [r for route in routes for r in [inst.node_ids.index(c + 1) for c in route] + [0]]
+    check_tours(make_env("cvrp10"), to_batch([inst]), torch.tensor(actions)[None, None])  # capacity respected
+    assert file_cost(inst, actions) == cost == OPTIMA["cvrplib"][name]
+    assert solution_in_file_ids(inst, actions) == [[c + 1 for c in route] for route in routes]
+
+
+def test_stored_instances_parse_and_match_the_optima_table():
+    names = {"tsplib": set(), "cvrplib": set()}
+    for group, ext in (("tsplib", ".tsp"), ("cvrplib", ".vrp")):
+        for file in sorted(os.listdir(os.path.join(DATA, group))):
+            if file.endswith(ext):
+                (inst,) = read_instances(os.path.join(DATA, group, file))
+                names[group].add(inst.name)
+    assert names["tsplib"] == set(OPTIMA["tsplib"]) and len(names["tsplib"]) >= 6
+    assert names["cvrplib"] == set(OPTIMA["cvrplib"]) and len(names["cvrplib"]) >= 5
+
+
+BAD_FILES = [
+    ("bad.tsp", "NAME : x\nTYPE : TSP\nDIMENSION : 2\nEDGE_WEIGHT_TYPE : EUC_2D\nNODE_COORD_SECTION\n1 0 0\n2 a 1\nEOF\n",
+     r"bad.tsp:7: expected numbers in NODE_COORD_SECTION"),
+    ("short.tsp", "NAME : x\nTYPE : TSP\nDIMENSION : 3\nEDGE_WEIGHT_TYPE : EUC_2D\nNODE_COORD_SECTION\n1 0 0\n2 1 1\nEOF\n",
+     "DIMENSION is 3 but NODE_COORD_SECTION has 2 nodes"),
+    ("one.tsp", "NAME : x\nTYPE : TSP\nDIMENSION : 1\nEDGE_WEIGHT_TYPE : EUC_2D\nNODE_COORD_SECTION\n1 0 0\nEOF\n",
+     "1 node.*expected at least 2"),
+    ("nan.tsp", "NAME : x\nTYPE : TSP\nDIMENSION : 2\nEDGE_WEIGHT_TYPE : EUC_2D\nNODE_COORD_SECTION\n1 0 0\n2 nan 1\nEOF\n",
+     "node 2 has a non-finite coordinate"),
+    ("geo.tsp", "NAME : x\nTYPE : TSP\nDIMENSION : 2\nEDGE_WEIGHT_TYPE : GEO\nNODE_COORD_SECTION\n1 0 0\n2 1 1\nEOF\n",
+     "EDGE_WEIGHT_TYPE 'GEO' is not supported"),
+    ("heavy.vrp", "NAME : x\nTYPE : CVRP\nDIMENSION : 3\nEDGE_WEIGHT_TYPE : EUC_2D\nCAPACITY : 10\nNODE_COORD_SECTION\n"
+     "1 0 0\n2 1 1\n3 2 2\nDEMAND_SECTION\n1 0\n2 4\n3 12\nDEPOT_SECTION\n1\n-1\nEOF\n",
+     "customer 3 has demand 12: expected 0..capacity 10"),
+    ("nodepot.vrp", "NAME : x\nTYPE : CVRP\nDIMENSION : 2\nEDGE_WEIGHT_TYPE : EUC_2D\nCAPACITY : 10\nNODE_COORD_SECTION\n"
+     "1 0 0\n2 1 1\nDEMAND_SECTION\n1 0\n2 4\nEOF\n", r"DEPOT_SECTION lists \[\]"),
+    ("junk.tsp", "hello world\n", r"junk.tsp:1: expected a KEY : VALUE line"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("name, text, message", BAD_FILES, ids=[b[0] for b in BAD_FILES])
+def test_bad_instance_files_name_the_file_and_the_problem(tmp_path, name, text, message):
+    (tmp_path / name).write_text(text)
+    with pytest.raises(InstanceError, match=message) as info:
+        read_instances(str(tmp_path / name))
+    assert name in str(info.value) or "node" in str(info.value)
+
+
+def test_bad_pickles_and_arrays(tmp_path):
+    with open(tmp_path / "obj.pkl", "wb") as f:
+        pickle.dump([np.zeros((5, 2))], f)  # numpy objects: refused, no class is ever built
+    with pytest.raises(InstanceError, match="obj.pkl holds a Python object"):
+        read_instances(str(tmp_path / "obj.pkl"))
+    cvrp = [([0.5, 0.5], [[0.1, 0.1], [0.2, 0.2]], [5, 40], 30.0)]
+    with open(tmp_path / "heavy.pkl", "wb") as f:
+        pickle.dump(cvrp, f)
+    with pytest.raises(InstanceError, match="heavy.pkl, instance 0: customer 2 has demand 40"):
+        read_instances(str(tmp_path / "heavy.pkl"))
+    np.savez(tmp_path / "nan.npz", locs=np.array([[[0.1, np.nan], [0.2, 0.3]]]))
+    with pytest.raises(InstanceError, match="nan.npz, instance 0: node 0 has a non-finite coordinate"):
+        read_instances(str(tmp_path / "nan.npz"))
+    with pytest.raises(InstanceError, match="unknown extension '.csv'"):
+        (tmp_path / "x.csv").write_text("1,2")
+        read_instances(str(tmp_path / "x.csv"))
+
+
+# -- solve and evaluate on files ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", ["greedy", "aug_multistart", "sample"])
+def test_solve_writes_whole_tours_in_file_numbering_and_file_units(tmp_path, mode, capsys):
+    ckpt = save_checkpoint(tmp_path / "best.pt", "tsp10")
+    files = [os.path.join(DATA, "tsplib", "eil51.tsp"), os.path.join(DATA, "tsplib", "berlin52.tsp")]
+    out = tmp_path / "sol.json"
+    solve_module.main([ckpt, *files, "--mode", mode, "--num-samples", "4", "--num-starts", "5", "--out", str(out)])
+    rows = json.loads(out.read_text())["instances"]
+    assert [r["name"] for r in rows] == ["eil51", "berlin52"]
+    for row, path in zip(rows, files):
+        (inst,) = read_instances(path)
+        assert sorted(row["tour"]) == sorted(inst.node_ids)  # a whole tour of the file's ids
+        rows_of_tour = [inst.node_ids.index(node) for node in row["tour"]]
+        assert row["cost"] == file_cost(inst, rows_of_tour) >= OPTIMA["tsplib"][inst.name]
+        assert row["time_s"] > 0
+    assert "mean cost" in capsys.readouterr().out
+
+
+def test_solve_cvrp_routes_respect_the_file_capacity(tmp_path):
+    ckpt = save_checkpoint(tmp_path / "best.pt", "cvrp10")
+    path = os.path.join(DATA, "cvrplib", "A-n32-k5.vrp")
+    out = tmp_path / "sol.json"
+    solve_module.main([ckpt, path, "--mode", "aug", "--out", str(out)])
+    (row,) = json.loads(out.read_text())["instances"]
+    (inst,) = read_instances(path)
+    served = [c for route in row["routes"] for c in route]
+    assert sorted(served) == sorted(inst.node_ids[1:])
+    demand_of = dict(zip(inst.node_ids, inst.demand))
+    assert all(sum(demand_of[c] for c in route) <= inst.capacity for route in row["routes"])
+    assert row["cost"] >= OPTIMA["cvrplib"]["A-n32-k5"]
+
+
+def test_best_solutions_are_the_best_of_their_mode(tmp_path):
+    policy = load_policy(save_checkpoint(tmp_path / "best.pt", "tsp10"))
+    env = make_env("tsp12")
+    instance = common.generate(env, 4, "cpu", torch.Generator().manual_seed(3))
+    actions, cost = solve_module.best_solutions(policy, instance, "aug_multistart", 12, 0)
+    assert torch.allclose(tour_cost(env, instance, actions[:, None])[:, 0], cost)
+    assert torch.allclose(cost, evaluate_module.best_costs(policy, instance, "aug_multistart", 12, 0))
+    greedy = solve_module.best_solutions(policy, instance, "greedy", 0, 0)[1]
+    assert (cost <= greedy + 1e-6).all()
+
+
+def run_tool(module, argv, monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", [module.__name__, *argv])
+    with pytest.raises(SystemExit) as stop:
+        module.main()
+    return stop.value.code, capsys.readouterr().err
+
+
+def test_evaluate_on_another_size_and_on_tsplib_files(tmp_path, monkeypatch, capsys):
+    ckpt = save_checkpoint(tmp_path / "best.pt", "tsp10")
+    monkeypatch.setattr(sys, "argv", ["evaluate", ckpt, "--env", "tsp20", "--test-size", "16", "--json",
+                                      "--modes", "greedy", "multistart"])  # fmt: skip
+    evaluate_module.main()
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [(r["trained_on"], r["env"], r["trajectories"]) for r in rows] == [
+        ("tsp10", "tsp20", 1),
+        ("tsp10", "tsp20", 20),
+    ]
+    policy = load_policy(ckpt)
+    data = common.kool_dataset(make_env("tsp20"), "test", 16)
+    assert rows[0]["mean_cost"] == pytest.approx(common.evaluate(policy, data).double().mean().item(), abs=1e-5)
+    files = [os.path.join(DATA, "tsplib", f) for f in ("eil51.tsp", "st70.tsp")]
+    monkeypatch.setattr(sys, "argv", ["evaluate", ckpt, "--files", *files, "--modes", "greedy", "--json"])
+    evaluate_module.main()
+    *per_instance, summary = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    for row in per_instance:
+        assert row["optimum"] == OPTIMA["tsplib"][row["name"]]
+        assert row["gaps_percent"]["greedy"] == pytest.approx(100 * (row["costs"]["greedy"] / row["optimum"] - 1))
+    assert summary["mean_gap_percent"]["greedy"] == pytest.approx(
+        np.mean([r["gaps_percent"]["greedy"] for r in per_instance])
+    )
+
+
+def test_tools_refuse_bad_input_in_one_line(tmp_path, monkeypatch, capsys):
+    ckpt = save_checkpoint(tmp_path / "best.pt", "tsp10")
+    not_json = tmp_path / "ref.json"
+    not_json.write_text("{ not json")
+    cases = [
+        (evaluate_module, [ckpt, "--test-size", "20000"], "--test-size 20000 is invalid: expected 1..10000"),
+        (evaluate_module, [str(not_json), "--test-size", "5"], "ref.json is not a checkpoint of the five scripts"),
+        (evaluate_module, [ckpt, "--test-size", "5", "--reference", str(not_json)], "--reference .*ref.json: cannot read it"),
+        (evaluate_module, [ckpt, "--env", "cvrp20"], "--env cvrp20 is not a TSP env"),
+        (evaluate_module, [ckpt, "--test-size", "abc"], "invalid int value: 'abc'"),
+        (solve_module, [ckpt, os.path.join(DATA, "cvrplib", "A-n32-k5.vrp")], "TSP policy .* the files hold CVRP"),
+        (solve_module, [ckpt, str(tmp_path / "missing.tsp")], "missing.tsp: no such file"),
+        (solve_module, [ckpt, os.path.join(DATA, "tsplib", "eil51.tsp"), "--num-starts", "60"], "--num-starts 60 is invalid"),
+    ]  # fmt: skip
+    for module, argv, message in cases:
+        code, err = run_tool(module, argv, monkeypatch, capsys)
+        assert code == 2, (argv, err)
+        assert len(err.strip().splitlines()) == 1 and err.startswith("error: "), err
+        assert re.search(message, err), (message, err)
+
+
+# -- training: progress, seeds, --track --------------------------------------------------------------
+
+
+def test_progress_prints_every_30_s_and_at_tenths_but_not_for_short_passes(monkeypatch, capsys):
+    clock = [1000.0]
+    monkeypatch.setattr(common.time, "time", lambda: clock[0])
+    progress = Progress("epoch 3", 100, done=0, after=200)
+    for i in range(1, 100):
+        clock[0] += 1.0  # one second per batch: 10 batches (a tenth) = 10 s
+        progress.update(i, 5.0 + 1 / i)
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 9  # at 10, 20, ..., 90; never at the end (the epoch line follows)
+    assert lines[0] == (
+        "  epoch 3: batch 10/100, 1000 ms/batch, cost 5.1000, ETA 1m30s, 4m50s for the remaining epochs' batches"
+    )
+    fast = Progress("greedy", 100)
+    for i in range(1, 100):
+        clock[0] += 0.01
+        fast.update(i, 1.0, unit="instance")
+    slow = Progress("epoch 0", 1000)
+    for i in range(1, 10):
+        clock[0] += 20.0  # under a tenth in 30 s: the 30 s rule
+        slow.update(i, 1.0)
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 4 and lines[0].startswith("  epoch 0: batch 2/1000, 20000 ms/batch")  # 40 s apart
+
+
+def test_training_prints_its_precision_and_refuses_out_of_range_seeds(tmp_path):
+    out, _ = run_in_process("pomo.py", tmp_path, "--env", "tsp10", *TINY, "--epochs", "1")
+    assert ": cpu, float32, " in out.splitlines()[0] and "autocast None" not in out
+    for seed in ("-1", "1099511627776"):
+        code, err = exit_in_process("pomo.py", "--run-dir", str(tmp_path), "--env", "tsp10", "--seed", seed)
+        assert code == 2 and err == f"error: --seed {seed} is invalid: expected an integer in 0..4294967295\n"
+
+
+def test_track_mirrors_tensorboard_to_wandb_when_asked(tmp_path, monkeypatch):
+    calls = []
+    fake = types.ModuleType("wandb")
+    fake.init = lambda **kwargs: calls.append(kwargs)
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    _, run_path = run_in_process("reinforce.py", tmp_path, "--env", "tsp10", *TINY, "--epochs", "1",
+                                 "--bl-eval-size", "64", "--track", "--wandb-project-name", "p")  # fmt: skip
+    (kwargs,) = calls
+    assert kwargs["sync_tensorboard"] and kwargs["project"] == "p" and kwargs["name"] == os.path.basename(run_path)
+    assert kwargs["config"]["track"] is True and kwargs["resume"] == "allow"
+    monkeypatch.setitem(sys.modules, "wandb", None)  # not installed: import fails
+    code, err = exit_in_process("grpo.py", "--run-dir", str(tmp_path), "--env", "tsp10", "--track")
+    assert code == 2 and "--track needs Weights & Biases" in err and len(err.splitlines()) == 1
+
+
+def test_the_five_scripts_and_tools_import_without_wandb(monkeypatch):
+    monkeypatch.setitem(sys.modules, "wandb", None)  # as if not installed: any import of it fails
+    for script in ("grpo.py", "p3o.py", "ppo.py", "reinforce.py", "pomo.py", "benchmarks/solve.py"):
+        namespace = runpy.run_path(os.path.join(ROOT, script), run_name="imported")
+        assert "Args" in namespace or "main" in namespace
