@@ -9,8 +9,9 @@ What is here (read top to bottom):
      ICLR 2019): encoder, the textbook decoding step and the fast one the code runs (a test
      compares them), and the policy API the five scripts use: `sample`, `greedy`, `score`;
   4. the greedy evaluator;
-  5. the run machinery: arguments and resume, the loop state, the guarded update, checkpoints,
-     stop signals and the final test. Losses, advantages, baselines and critics live in the scripts.
+  5. the run machinery: arguments and resume, the loop state, live progress, the guarded update,
+     checkpoints, stop signals and the final test; `load_policy` reads any run's checkpoint back for
+     use on instances of any size. Losses, advantages, baselines and critics live in the scripts.
 
 Conventions. An instance batch is a dict of tensors: TSP {"locs": (B, n, 2)}; CVRP
 {"locs": (B, n + 1, 2), "demand": (B, n + 1)} with node 0 the depot (demand 0) and demands divided

@@ -403,8 +403,12 @@ def test_progress_prints_every_30_s_and_at_tenths_but_not_for_short_passes(monke
 
 
 def test_training_prints_its_precision_and_refuses_out_of_range_seeds(tmp_path):
-    out, _ = run_in_process("pomo.py", tmp_path, "--env", "tsp10", *TINY, "--epochs", "1")
+    out, run_path = run_in_process("pomo.py", tmp_path, "--env", "tsp10", *TINY, "--epochs", "1")
     assert ": cpu, float32, " in out.splitlines()[0] and "autocast None" not in out
+    instance = {"locs": torch.rand(3, 15, 2)}
+    for name in ("best.pt", "last.pt"):  # a real run's checkpoints, used at another size
+        with torch.inference_mode():
+            check_tours(make_env("tsp15"), instance, load_policy(os.path.join(run_path, name)).greedy(instance).actions)
     for seed in ("-1", "1099511627776"):
         code, err = exit_in_process("pomo.py", "--run-dir", str(tmp_path), "--env", "tsp10", "--seed", seed)
         assert code == 2 and err == f"error: --seed {seed} is invalid: expected an integer in 0..4294967295\n"
