@@ -1,7 +1,11 @@
-"""Run the paper's experiment grid, sequentially, one folder per run, skipping finished runs.
+"""Run the paper's experiment grid, one folder per run, skipping finished runs and resuming
+interrupted ones: one run at a time, one run per device from a queue, or as a Slurm job array.
 
     python -m benchmarks.grid --dry-run                           # list the 44 runs and what would happen
-    python -m benchmarks.grid                                     # all of them (GPU: days)
+    python -m benchmarks.grid                                     # all of them, one after the other (GPU: days)
+    python -m benchmarks.grid --devices cuda:0 cuda:1 cuda:2 cuda:3   # one run per GPU, from a queue
+    python -m benchmarks.grid --scale cpu --jobs 2                # two runs at once on the CPU (1 thread each)
+    python -m benchmarks.grid --slurm grid.sbatch --slurm-time 24:00:00 && sbatch grid.sbatch   # a job array
     python -m benchmarks.grid --only algo=grpo,pomo env=tsp100    # a subset
     python -m benchmarks.grid --scale cpu                         # the same grid at CPU size (about an hour)
     python -m benchmarks.grid --rl4co                             # the paper's RL4CO configuration (runs/grid_rl4co)
@@ -10,21 +14,41 @@
 The grid: 5 algorithms x {tsp50, tsp100, cvrp50, cvrp100} x seeds {42, 123} at 100 epochs (Table 1),
 plus POMO and REINFORCE at 8x the epochs on tsp100 and cvrp100, seed 42 (Table 2: the gradient updates
 of 100 GRPO epochs). `--scale cpu` keeps the structure with tsp20/cvrp20 in place of the 50/100 sizes,
-5 epochs (40 for the matched runs), a 3-layer model and 5,120 instances per epoch.
+5 epochs (40 for the matched runs), a 3-layer model and 5,120 instances per epoch; `--scale smoke`
+(tsp10/cvrp10, a 2-layer model of width 32, 2 epochs of 640 instances) checks the machinery in seconds.
 
 Each run goes to `<root>/<env>__<algo>__s<seed>__e<epochs>/` (given to the script as --run-dir; the
 script makes its run folder inside). A run whose `result.json` exists is skipped; one that has a
-`last.pt` but no result (interrupted) is resumed with --resume. `--rl4co` passes --rl4co to every
-script (README: RL4CO behaviour) and keeps its runs in a root of their own, so the report of a root
-shows one configuration.
+`last.pt` but no result (interrupted) is resumed with --resume; one whose folder a live process has
+locked is skipped as running. `--rl4co` passes --rl4co to every script (README: RL4CO behaviour) and
+keeps its runs in a root of their own, so the report of a root shows one configuration.
+
+Many devices. `--devices D1 D2 ...` starts one run per device (`--device Di`) and the next run from
+the queue on whichever device comes free; `--jobs K` runs K at a time on the scripts' default
+device (on a CPU each with cores / K threads). Each run's output goes to a `grid_<time>.log` in its
+folder; the grid prints a line as each starts and ends. Ctrl-C or SIGTERM is passed on to every run,
+which saves last.pt and stops (rerun the command to resume). A failed run does not stop the others;
+the grid exits 1 at the end and names it.
+
+Slurm. `--slurm FILE` writes a job array with one task per selected run: task i runs
+`python -m benchmarks.grid ... --index i`, which becomes the training script itself (exec). The array
+asks Slurm for SIGTERM 120 s before the time limit (`--signal=B:TERM@120`); the batch shell passes it
+to the run, which saves last.pt and exits, and the task requeues itself (`scontrol requeue`, with
+`--requeue` so preempted tasks come back too). Started again, the task resumes from last.pt; a task
+whose run has finished exits at once.
 """
 
 import argparse
 import glob
 import os
+import shlex
+import signal
 import subprocess
 import sys
+import time
 from typing import NamedTuple
+
+import torch
 
 from common import ArgumentParser, run_folder_holder
 
@@ -42,6 +66,15 @@ SCALES = {
         "matched_envs": ["tsp20", "cvrp20"],
         "epochs": 5,
         "flags": ["--n-layers", "3", "--train-size", "5120", "--val-size", "1000", "--test-size", "1000"],
+        "reinforce_flags": ["--bl-eval-size", "1000"],
+    },
+    "smoke": {
+        "envs": ["tsp10", "cvrp10"],
+        "matched_envs": ["tsp10"],
+        "epochs": 2,
+        "flags": "--n-layers 2 --embed-dim 32 --n-heads 4 --batch-size 64 --train-size 640 --val-size 64 "
+        "--test-size 64 --eval-batch-size 64".split(),
+        "reinforce_flags": ["--bl-eval-size", "64"],
     },
 }
 SEEDS = [42, 123]
@@ -103,15 +136,19 @@ def status(root: str, run: Run):
     return "new", None
 
 
-def command(root: str, run: Run, scale: str, rl4co: bool = False):
+def command(root: str, run: Run, scale: str, rl4co: bool = False, device: str = None, extra: tuple = ()):
+    """The run's command line (new or --resume), or None if it is done or running; `device`: --device;
+    `extra`: more flags for a new run (a resumed run keeps its own)."""
     state, folder = status(root, run)
     if state in ("done", "running"):
         return None
+    on_device = ["--device", device] if device else []
     if state == "resume":
-        return [sys.executable, os.path.join(ROOT, f"{run.algo}.py"), "--resume", folder, "--epochs", str(run.epochs)]
+        script = os.path.join(ROOT, f"{run.algo}.py")
+        return [sys.executable, script, "--resume", folder, "--epochs", str(run.epochs), *on_device]
     flags = list(SCALES[scale]["flags"]) + (["--rl4co"] if rl4co else [])
-    if run.algo == "reinforce" and scale == "cpu":
-        flags += ["--bl-eval-size", "1000"]
+    if run.algo == "reinforce":
+        flags += SCALES[scale].get("reinforce_flags", [])
     return [
         sys.executable,
         os.path.join(ROOT, f"{run.algo}.py"),
@@ -124,7 +161,111 @@ def command(root: str, run: Run, scale: str, rl4co: bool = False):
         "--run-dir",
         run_dir(root, run),
         *flags,
+        *extra,
+        *on_device,
     ]
+
+
+def label(index: int, total: int, run: Run) -> str:
+    return f"[{index}/{total}] {run.table}: {run.algo} {run.env} seed {run.seed}, {run.epochs} epochs"
+
+
+def skip_message(root: str, run: Run) -> str:
+    state, folder = status(root, run)
+    return (
+        f"running in {folder} (process {run_folder_holder(folder)}), skipped" if state == "running" else "done, skipped"
+    )
+
+
+def run_queue(root: str, runs: list, opts, slots: list) -> list:
+    """Run `runs` with one process per slot (a device name, or None for the scripts' default), the
+    next run from the queue on whichever slot comes free. Returns the labels of the failed runs."""
+    threads = max(1, (os.cpu_count() or 1) // len(slots))
+    queue, active, failed, stopping = list(enumerate(runs, 1)), {}, [], []
+
+    def stop(signum, frame):  # pass the stop on: each run saves last.pt at the end of its batch
+        stopping.append(signum)
+        for proc, _, _ in active.values():
+            proc.send_signal(signal.SIGTERM)
+
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while (queue and not stopping) or active:
+            for slot, device in enumerate(slots):
+                while slot not in active and queue and not stopping:
+                    index, run = queue.pop(0)
+                    cmd = command(root, run, opts.scale, opts.rl4co, device, opts.flags)
+                    name = label(index, len(runs), run)
+                    if cmd is None:
+                        print(f"{name}: {skip_message(root, run)}", flush=True)
+                        continue
+                    os.makedirs(run_dir(root, run), exist_ok=True)
+                    log_path = os.path.join(run_dir(root, run), f"grid_{int(time.time())}_{index}.log")
+                    env = dict(os.environ)
+                    if (device or ("cuda" if torch.cuda.is_available() else "cpu")) == "cpu":
+                        env.setdefault("OMP_NUM_THREADS", str(threads))  # K runs share the cores
+                    with open(log_path, "a") as log:
+                        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
+                    active[slot] = (proc, name, log_path)
+                    where = f" on {device}" if device else ""
+                    print(
+                        f"{name}: started{where} (process {proc.pid}): {' '.join(cmd[1:])}; log {log_path}", flush=True
+                    )
+            time.sleep(opts.poll_s)
+            for slot, (proc, name, log_path) in list(active.items()):
+                if proc.poll() is None:
+                    continue
+                del active[slot]
+                if proc.returncode == 0:
+                    print(f"{name}: finished", flush=True)
+                else:
+                    failed.append(name)
+                    print(f"{name}: exited with status {proc.returncode}, see {log_path}", flush=True)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if stopping:
+        print("stopped: the runs saved last.pt; rerun the same command to resume them", flush=True)
+        raise SystemExit(128 + stopping[0])
+    return failed
+
+
+def slurm_script(opts, root: str, total: int) -> str:
+    """A Slurm job array with one task per selected run (README: Many GPUs)."""
+    grid = [sys.executable, "-m", "benchmarks.grid", "--root", os.path.abspath(root), "--scale", opts.scale]
+    grid += (["--only", *opts.only] if opts.only else []) + (["--rl4co"] if opts.rl4co else [])
+    grid += [f"--flags={shlex.join(opts.flags)}"] if opts.flags else []
+    logs = os.path.join(os.path.abspath(root), "slurm")
+    lines = [
+        "#!/bin/bash",
+        f"#SBATCH --job-name={opts.slurm_job_name}",
+        f"#SBATCH --array=0-{total - 1}" + (f"%{opts.slurm_parallel}" if opts.slurm_parallel else ""),
+        f"#SBATCH --time={opts.slurm_time}",
+        f"#SBATCH --cpus-per-task={opts.slurm_cpus}",
+        *([f"#SBATCH --gres={opts.slurm_gres}"] if opts.slurm_gres else []),
+        *([f"#SBATCH --partition={opts.slurm_partition}"] if opts.slurm_partition else []),
+        "#SBATCH --requeue",
+        "#SBATCH --open-mode=append",
+        "#SBATCH --signal=B:TERM@120",
+        f"#SBATCH --output={logs}/%A_%a.out",
+        f"# Written by: python -m benchmarks.grid {shlex.join(sys.argv[1:])}",
+        "# Task i trains run i of the grid's plan (python -m benchmarks.grid ... --index i). 120 s before the",
+        "# time limit Slurm sends SIGTERM to this shell, which passes it on: the run saves last.pt and exits;",
+        "# the task then requeues itself and, started again, resumes from last.pt. A finished run exits at once.",
+        f"cd {shlex.quote(ROOT)}",
+        f'{shlex.join(grid)} --index "$SLURM_ARRAY_TASK_ID" &',
+        "child=$!",
+        "requeue() {",
+        '  kill -TERM "$child" 2>/dev/null',
+        '  wait "$child"',
+        '  echo "SIGTERM: last.pt saved, requeueing ${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}"',
+        '  scontrol requeue "${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}"',
+        "  exit 0",
+        "}",
+        "trap requeue TERM",
+        'wait "$child"  # a SIGTERM interrupts this wait and runs requeue',
+    ]
+    return "\n".join(lines) + "\n"
 
 
 def main():
@@ -134,25 +275,73 @@ def main():
     parser.add_argument("--only", nargs="*", default=[], help="filters like algo=grpo,pomo env=tsp100 seed=42")
     parser.add_argument("--dry-run", action="store_true", help="print what would run and stop")
     parser.add_argument("--rl4co", action="store_true", help="run every script with --rl4co (the paper's RL4CO setup)")
+    parser.add_argument("--flags", default="", help="more flags for every new run, e.g. --flags='--dtype bf16'")
+    parser.add_argument("--devices", nargs="+", help="one run per device at a time, e.g. cuda:0 cuda:1")
+    parser.add_argument(
+        "--jobs", type=int, default=0, help="runs at a time on the default device (CPU: cores/K threads)"
+    )
+    parser.add_argument("--poll-s", type=float, default=2.0, help=argparse.SUPPRESS)
+    parser.add_argument("--index", type=int, help="run only the i-th run of the plan (0-based), in this process")
+    parser.add_argument("--slurm", metavar="FILE", help="write a Slurm job array (one task per run) to FILE")
+    parser.add_argument("--slurm-time", default="24:00:00", help="the array tasks' time limit")
+    parser.add_argument("--slurm-gres", default="gpu:1", help="generic resources per task ('' for none)")
+    parser.add_argument("--slurm-cpus", type=int, default=8, help="CPUs per task")
+    parser.add_argument("--slurm-partition", default="", help="the partition, if not the default")
+    parser.add_argument("--slurm-parallel", type=int, default=0, help="at most this many tasks at once (0: no limit)")
+    parser.add_argument("--slurm-job-name", default="nco-grid")
     opts = parser.parse_args()
     root = opts.root or os.path.join(
         "runs", ("grid" if opts.scale == "paper" else f"grid_{opts.scale}") + ("_rl4co" if opts.rl4co else "")
     )
-    runs = select(grid(opts.scale), opts.only)
+    runs, opts.flags = select(grid(opts.scale), opts.only), tuple(shlex.split(opts.flags))
+    if not runs:
+        parser.error(f"--only {' '.join(opts.only)} selects no run")
+    if opts.jobs < 0 or (opts.jobs and opts.devices):
+        parser.error(f"--jobs {opts.jobs} is invalid: expected K >= 1, and either --jobs or --devices, not both")
+    if opts.slurm:
+        script = slurm_script(opts, root, len(runs))
+        try:
+            os.makedirs(os.path.join(root, "slurm"), exist_ok=True)
+            with open(opts.slurm, "w") as f:
+                f.write(script)
+        except OSError as error:
+            parser.error(f"cannot write --slurm {opts.slurm}: {error.strerror}")
+        print(f"{opts.slurm}: a job array of {len(runs)} tasks (one per run); submit it with: sbatch {opts.slurm}")
+        return
+    if opts.index is not None:
+        if not 0 <= opts.index < len(runs):
+            parser.error(
+                f"--index {opts.index} is invalid: expected 0..{len(runs) - 1} (the plan has {len(runs)} runs)"
+            )
+        run = runs[opts.index]
+        cmd = command(root, run, opts.scale, opts.rl4co, opts.devices[0] if opts.devices else None, opts.flags)
+        name = label(opts.index + 1, len(runs), run)
+        if cmd is None:
+            print(f"{name}: {skip_message(root, run)}", flush=True)
+            return
+        print(f"{name}: {' '.join(cmd[1:])}", flush=True)
+        if not opts.dry_run:  # become the run: a signal to this process (Slurm's SIGTERM) reaches the script
+            os.execv(sys.executable, cmd)
+        return
+    if (opts.devices or opts.jobs) and not opts.dry_run:
+        failed = run_queue(root, runs, opts, opts.devices or [None] * opts.jobs)
+        if failed:
+            raise SystemExit(
+                f"error: {len(failed)} run(s) failed: {'; '.join(failed)}; rerun the same command to resume"
+            )
+        return
     for index, run in enumerate(runs, 1):
-        cmd = command(root, run, opts.scale, opts.rl4co)
-        label = f"[{index}/{len(runs)}] {run.table}: {run.algo} {run.env} seed {run.seed}, {run.epochs} epochs"
+        cmd = command(root, run, opts.scale, opts.rl4co, extra=opts.flags)
+        name = label(index, len(runs), run)
         if cmd is None:  # done or running: say which
-            state, folder = status(root, run)
-            running = f"running in {folder} (process {run_folder_holder(folder)})" if state == "running" else ""
-            print(f"{label}: {running or 'done'}, skipped")
+            print(f"{name}: {skip_message(root, run)}")
             continue
-        print(f"{label}: {' '.join(cmd[1:])}", flush=True)
+        print(f"{name}: {' '.join(cmd[1:])}", flush=True)
         if not opts.dry_run:
             finished = subprocess.run(cmd, cwd=ROOT)
             if finished.returncode != 0:
                 raise SystemExit(
-                    f"error: {label} exited with status {finished.returncode}; rerun the same command to "
+                    f"error: {name} exited with status {finished.returncode}; rerun the same command to "
                     "resume it (finished runs are skipped)"
                 )
 

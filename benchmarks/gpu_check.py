@@ -1,0 +1,177 @@
+"""The GPU check: one command, at most about 8 minutes on one GPU, recording what has not yet been
+measured on a GPU, into one JSON file under results/gpu/ (the README's performance section quotes it).
+
+    python -m benchmarks.gpu_check                     # on a CUDA machine: results/gpu/<gpu>_<date>.json
+    python -m benchmarks.gpu_check --smoke --device cpu --out /tmp/gpu_check.json   # the same steps, toy size
+
+Steps, in this order, each skipped (and listed under "skipped") once the time budget is spent:
+1. every script's training throughput at the paper's config (6 layers, batch 256, fp16 autocast) on
+   tsp100 and cvrp100: ms per batch, instances/s, gradient updates/s, peak GPU memory
+   (benchmarks/throughput.py's measurement: the real script, median batch time after 2 warm-up
+   batches), and the greedy evaluation rate (instances/s, batch 1024) of an untrained AM;
+2. one REINFORCE epoch of tsp100 at the paper's config (100,000 instances, rollout baseline, 10,000
+   validation instances), with and without --rl4co: the wall time of the epoch and its costs;
+3. the throughput of step 1 again with --compile (torch.compile of the encoders), tsp100 first.
+"""
+
+import argparse
+import datetime
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+
+import torch
+
+from benchmarks.throughput import UPDATES_PER_BATCH, time_eval_and_encoder, time_script
+from common import ArgumentParser
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def throughput_case(algo, env_name, opts, compile_encoder: bool) -> dict:
+    case = argparse.Namespace(**{**vars(opts), "compile": compile_encoder})
+    with tempfile.TemporaryDirectory() as run_dir:
+        batch_ms, peak_mb = time_script(algo, env_name, case, run_dir)
+    return {
+        "algo": algo,
+        "env": env_name,
+        "compile": compile_encoder,
+        "ms_per_batch": round(batch_ms, 1),
+        "train_instances_per_s": round(1000 * opts.batch_size / batch_ms, 1),
+        "gradient_updates_per_s": round(1000 * UPDATES_PER_BATCH[algo] / batch_ms, 2),
+        "peak_memory_mb": round(peak_mb),
+    }
+
+
+def reinforce_epoch(opts, rl4co: bool, timeout_s: float) -> dict:
+    """One REINFORCE epoch in a subprocess: its wall time and costs from result.json."""
+    with tempfile.TemporaryDirectory() as run_dir:
+        cmd = [sys.executable, os.path.join(ROOT, "reinforce.py"), "--env", opts.epoch_env, "--epochs", "1"]
+        cmd += ["--device", opts.device, "--dtype", opts.dtype, "--run-dir", run_dir, *opts.epoch_flags]
+        cmd += ["--rl4co"] if rl4co else []
+        start = time.time()
+        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s)
+        if proc.returncode != 0:
+            raise RuntimeError(
+                f"{' '.join(cmd[1:])} exited {proc.returncode}: {proc.stdout[-2000:]}{proc.stderr[-2000:]}"
+            )
+        (folder,) = os.listdir(run_dir)
+        with open(os.path.join(run_dir, folder, "result.json")) as f:
+            result = json.load(f)
+    epoch_line = next(line for line in proc.stdout.splitlines() if line.startswith("epoch 0:"))
+    return {
+        "rl4co": rl4co,
+        "env": opts.epoch_env,
+        "train_wall_time_s": round(result["wall_time_s"], 1),
+        "process_wall_time_s": round(time.time() - start, 1),
+        "epoch_line": epoch_line,
+        "val_cost": result["best_val_cost"],
+        "test_cost": result["test_cost"],
+        "gradient_updates": result["gradient_updates"],
+    }
+
+
+def main():
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cuda")
+    parser.add_argument("--budget-s", type=float, default=450.0, help="stop starting new steps after this")
+    parser.add_argument("--smoke", action="store_true", help="toy sizes: checks the steps, measures nothing")
+    parser.add_argument("--out", help="default: results/gpu/<device name>_<date>.json")
+    opts = parser.parse_args()
+    if opts.device.startswith("cuda") and not torch.cuda.is_available():
+        parser.error("--device cuda: CUDA is not available here (for a dry run on the CPU: --smoke --device cpu)")
+    start = time.time()
+    device = torch.device(opts.device)
+    if opts.smoke:  # the same steps, toy sizes
+        opts.envs, opts.batch_size, opts.n_layers, opts.batches, opts.warmup, opts.eval_size = (
+            ["tsp10", "cvrp10"], 32, 2, 3, 1, 64)  # fmt: skip
+        opts.epoch_env, opts.epoch_flags = (
+            "tsp10",
+            "--n-layers 2 --train-size 256 --batch-size 64 --val-size 64 --test-size 64 --bl-eval-size 64".split(),
+        )
+    else:
+        opts.envs, opts.batch_size, opts.n_layers, opts.batches, opts.warmup, opts.eval_size = (
+            ["tsp100", "cvrp100"], 256, 6, 5, 2, 10_000)  # fmt: skip
+        opts.epoch_env, opts.epoch_flags = "tsp100", ["--val-size", "10000", "--test-size", "1000"]
+    opts.dtype = "fp16" if device.type == "cuda" else "fp32"
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    report = {
+        "machine": {
+            "device": name,
+            "torch": torch.__version__,
+            "cuda": torch.version.cuda,
+            "dtype": opts.dtype,
+            "batch_size": opts.batch_size,
+            "n_layers": opts.n_layers,
+            "smoke": opts.smoke,
+            "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        },
+        "throughput": [],
+        "greedy_eval": [],
+        "reinforce_epoch": [],
+        "throughput_compile": [],
+        "skipped": [],
+        "errors": [],
+    }
+
+    def left() -> float:
+        return opts.budget_s - (time.time() - start)
+
+    def step(label, key, work):
+        if left() <= 0:
+            report["skipped"].append(label)
+            return
+        try:
+            report[key].append(work())
+            outcome = report[key][-1]
+        except Exception as error:  # record and go on: one failed case must not lose the others
+            outcome = f"{type(error).__name__}: {str(error)[-1500:]}"
+            report["errors"].append(f"{label}: {outcome}")
+        print(f"{time.time() - start:6.0f}s {label}: {outcome}", flush=True)
+
+    for env_name in opts.envs:
+
+        def greedy(env_name=env_name):
+            rate, encoder_ms = time_eval_and_encoder(env_name, opts, device)
+            return {
+                "env": env_name,
+                "greedy_eval_instances_per_s": round(rate, 1),
+                "encoder_fwd_bwd_ms": round(encoder_ms, 1),
+            }
+
+        step(f"greedy evaluation {env_name}", "greedy_eval", greedy)
+        for algo in UPDATES_PER_BATCH:
+            step(f"{algo} {env_name}", "throughput", lambda a=algo, e=env_name: throughput_case(a, e, opts, False))
+    for rl4co in (False, True):
+        step(
+            f"reinforce epoch {opts.epoch_env}{' --rl4co' if rl4co else ''}",
+            "reinforce_epoch",
+            lambda r=rl4co: reinforce_epoch(opts, r, max(left(), 1.0)),
+        )
+    for env_name in opts.envs:
+        for algo in UPDATES_PER_BATCH:
+            if opts.smoke:  # torch.compile is for CUDA; on a CPU it only costs minutes of compilation
+                report["skipped"].append(f"{algo} {env_name} --compile (--smoke)")
+                continue
+            step(
+                f"{algo} {env_name} --compile",
+                "throughput_compile",
+                lambda a=algo, e=env_name: throughput_case(a, e, opts, True),
+            )
+    report["total_s"] = round(time.time() - start, 1)
+    out = opts.out or os.path.join(
+        ROOT, "results", "gpu", f"{re.sub(r'[^A-Za-z0-9]+', '_', name)}_{datetime.date.today().isoformat()}.json"
+    )
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    with open(out, "w") as f:
+        json.dump(report, f, indent=1)
+    print(f"{out}: {len(report['throughput'])} + {len(report['throughput_compile'])} throughput cases, "
+          f"{len(report['skipped'])} skipped, {len(report['errors'])} errors, {report['total_s']}s")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
