@@ -9,9 +9,10 @@ What is here (read top to bottom):
      ICLR 2019): encoder, the textbook decoding step and the fast one the code runs (a test
      compares them), and the policy API the five scripts use: `sample`, `greedy`, `score`;
   4. the greedy evaluator;
-  5. the run machinery: arguments and resume, the loop state, live progress, the guarded update,
-     checkpoints, stop signals and the final test; `load_policy` reads any run's checkpoint back for
-     use on instances of any size. Losses, advantages, baselines and critics live in the scripts.
+  5. the run machinery: arguments and resume, data parallel under torchrun, the loop state, live
+     progress, the guarded update, checkpoints, stop signals and the final test; `load_policy` reads
+     any run's checkpoint back for use on instances of any size. Losses, advantages, baselines and
+     critics live in the scripts.
 
 Conventions. An instance batch is a dict of tensors: TSP {"locs": (B, n, 2)}; CVRP
 {"locs": (B, n + 1, 2), "demand": (B, n + 1)} with node 0 the depot (demand 0) and demands divided
@@ -38,6 +39,7 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 import torch
+import torch.distributed as dist
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
@@ -677,7 +679,12 @@ def evaluate(policy, instances: dict, batch_size=1024, device=None, num_starts=0
     device = torch.device(device) if device is not None else next(policy.parameters()).device
     was_training = policy.training
     policy.eval()
-    env, costs = policy.env, []
+    env, costs, total = policy.env, [], instances["locs"].shape[0]
+    if distributed():  # torchrun: one model on every rank, each solving its share of the instances
+        average_buffers(policy)
+        rank, world = dist.get_rank(), dist.get_world_size()
+        share = math.ceil(total / world)
+        instances = index_instances(instances, slice(rank * share, (rank + 1) * share))
     try:
         # inference_mode: like no_grad, minus autograd's version and view bookkeeping (faster)
         with torch.inference_mode():
@@ -694,7 +701,12 @@ def evaluate(policy, instances: dict, batch_size=1024, device=None, num_starts=0
     finally:
         policy.train(was_training)
     # Concatenated outside inference mode: a normal tensor that callers may modify in place.
-    return torch.cat(costs)
+    costs = torch.cat(costs) if costs else torch.zeros(0)
+    if distributed():  # every rank gets all costs, in the instances' order
+        gathered = [None] * dist.get_world_size()
+        dist.all_gather_object(gathered, costs)
+        costs = torch.cat(gathered)[:total]
+    return costs
 
 
 # ---------------------------------------------------------------------------------------------
@@ -765,6 +777,8 @@ class Run(NamedTuple):
     device: torch.device
     amp_dtype: Optional[torch.dtype]  # autocast dtype; None = plain float32
     resumed: Optional[dict]  # last.pt of the run being resumed; None for a new run
+    rank: int = 0  # torchrun: this process's rank; rank 0 alone logs and writes checkpoints
+    world: int = 1  # torchrun: the number of processes that share each batch
 
     @property
     def precision(self) -> str:
@@ -810,6 +824,7 @@ def parse_args(Args, script_file: str, keep: tuple = ()):
         check_writable_dir(args.resume or args.run_dir)
     except ValueError as error:
         fail(str(error))
+    rank, world, device = init_distributed(device)
     args.eval_batch_size = args.eval_batch_size or (1024 if device.type == "cuda" else 128)
     if not 0 <= args.seed < 2**32:  # numpy's seed range
         fail(f"--seed {args.seed} is invalid: expected an integer in 0..{2**32 - 1}")
@@ -828,22 +843,108 @@ def parse_args(Args, script_file: str, keep: tuple = ()):
         fail(
             f"--lr {args.lr} / --max-grad-norm {args.max_grad_norm} are invalid: expected lr >= 0 and max-grad-norm > 0"
         )
+    last_batch = args.train_size % args.batch_size
+    if world > 1 and (args.batch_size % world or last_batch % world):
+        fail(
+            f"--batch-size {args.batch_size} (last batch {last_batch or args.batch_size}) is invalid with "
+            f"{world} processes: expected every batch to be a multiple of {world}, so that all ranks get equal shards"
+        )
     path = args.resume or os.path.join(args.run_dir, f"{env.name}__{args.exp_name}__{args.seed}__{int(time.time())}")
-    return args, Run(script, path, env, device, amp_dtype, resumed)
+    if world > 1:  # every rank uses rank 0's folder (their clocks may name it differently)
+        shared = [path]
+        dist.broadcast_object_list(shared, src=0)
+        path = shared[0]
+    return args, Run(script, path, env, device, amp_dtype, resumed, rank, world)
 
 
-def minibatch_count(args) -> int:
+def minibatch_count(args, world: int = 1) -> int:
     """k = 1 / args.minibatch_fraction; exits 2 unless k is an integer that divides the batch size
-    and the epoch's last batch (if smaller) has at least k instances."""
+    and the epoch's last batch (if smaller) has at least k instances (per rank under torchrun)."""
     fraction, last_batch = args.minibatch_fraction, args.train_size % args.batch_size
     k = round(1 / fraction) if 0 < fraction <= 1 else 0
-    if not 0 < fraction <= 1 or abs(k * fraction - 1) > 1e-9 or args.batch_size % k or 0 < last_batch < k:
+    per_rank, last_per_rank = args.batch_size // world, last_batch // world
+    if not 0 < fraction <= 1 or abs(k * fraction - 1) > 1e-9 or per_rank % k or 0 < last_per_rank < k:
         fail(
             f"--minibatch-fraction {fraction} is invalid with --batch-size {args.batch_size}: "
             "expected 1/k for an integer k that divides the batch size (e.g. 1, 0.5, 0.25)"
             + (f", and a last batch (here {last_batch}) of at least k instances" if last_batch else "")
         )
     return k
+
+
+# -- data parallel (torchrun --nproc-per-node K <script>.py ...) --------------------------------
+# Every rank draws the same global batch from the same generator and trains on its own shard of
+# instances (a GRPO group or P3O pair stays on one rank); the gradients are averaged over the ranks
+# before the clip, so every rank takes the same step and the update is counted once. Rank 0 alone
+# logs and writes checkpoints; validation and test split their instances over the ranks. Batch norm
+# normalizes over each rank's shard (its statistics are per rank; instance norm is unaffected).
+
+
+def init_distributed(device: torch.device):
+    """(rank, world size, device) from torchrun's environment; (0, 1, device) in a plain process.
+    NCCL on CUDA (one GPU per rank, cuda:LOCAL_RANK), gloo on the CPU. Other ranks print nothing."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1, device
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    rank = dist.get_rank()
+    if device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
+    if rank > 0:
+        sys.stdout = open(os.devnull, "w")  # one copy of every line: rank 0's
+    return rank, world, device
+
+
+def distributed() -> bool:
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
+def shard(instance: dict, run: "Run"):
+    """(this rank's rows of the global batch, their number): all of it in a plain process."""
+    if run.world == 1:
+        return instance, instance["locs"].shape[0]
+    size = instance["locs"].shape[0] // run.world  # parse_args checked that every batch divides
+    return index_instances(instance, slice(run.rank * size, (run.rank + 1) * size)), size
+
+
+def average_gradients(parameters) -> None:
+    """The mean gradient over the ranks, in place (one flat all-reduce)."""
+    grads = [p.grad for p in parameters if p.grad is not None]
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    dist.all_reduce(flat)
+    flat /= dist.get_world_size()
+    for g, part in zip(grads, flat.split([g.numel() for g in grads])):
+        g.copy_(part.view_as(g))
+
+
+def global_mean(value: torch.Tensor) -> torch.Tensor:
+    """The mean of a per-rank mean over the ranks (equal shards): the batch mean of one process."""
+    if not distributed():
+        return value
+    value = value.detach().clone()
+    dist.all_reduce(value)
+    return value / dist.get_world_size()
+
+
+def average_buffers(module: nn.Module) -> None:
+    """Batch norm's running statistics averaged over the ranks, so that all evaluate one model."""
+    for buffer in module.buffers():
+        if buffer.is_floating_point():
+            dist.all_reduce(buffer)
+            buffer /= dist.get_world_size()
+
+
+def stop_requested(received: list) -> bool:
+    """Whether a stop signal arrived (`install_stop_handlers`), on any rank: all stop at one batch."""
+    if not distributed():
+        return bool(received)
+    flag = torch.tensor([float(bool(received))], device="cuda" if dist.get_backend() == "nccl" else "cpu")
+    dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+    if flag.item() and not received:
+        received.append(signal.SIGTERM)  # another rank got it: exit as it does
+    return bool(flag.item())
 
 
 def build_policy(env: Env, args, **kwargs) -> AttentionModel:
@@ -959,7 +1060,7 @@ def lock_run_folder(run: Run) -> None:
     A second process (new or --resume) exits 2 naming the holder. The kernel drops the lock with its
     process, so a run killed by SIGKILL resumes."""
     key = os.path.realpath(run.path)
-    if key in _held_locks:  # this process holds it already (a test runs scripts in process)
+    if key in _held_locks or run.rank > 0:  # held already (a test runs scripts in process); torchrun: rank 0's
         return
     os.makedirs(run.path, exist_ok=True)
     lock = open(os.path.join(run.path, LOCK_FILE), "a+")
@@ -1028,9 +1129,18 @@ class RunWriter(SummaryWriter):
         write_or_stop(self.run, None, self.what, super().close)
 
 
+class NullWriter:
+    """The writer of ranks > 0 under torchrun: rank 0 alone logs."""
+
+    def __getattr__(self, name):
+        return lambda *args, **kwargs: None
+
+
 def open_writer(run: Run, args, loop: LoopState) -> SummaryWriter:
     """TensorBoard writer of the run, with the hyperparameters as a markdown table. With --track,
     Weights & Biases mirrors it (CleanRL's way: `sync_tensorboard`, so the scripts log once)."""
+    if run.rank > 0:
+        return NullWriter()
     if args.track:  # before the writer exists: wandb patches TensorBoard's writer to follow it
         import wandb
 
@@ -1075,7 +1185,8 @@ def stop_run(run: Run, writer: SummaryWriter, received: list):
     """After a stop signal, with last.pt saved: say how to continue, exit 128 + the signal."""
     writer.close()
     last = os.path.join(run.path, "last.pt")
-    print(f"stopped: saved {last}; continue with: python {run.script} --resume {run.path}")
+    launcher = f"torchrun --nproc-per-node {run.world}" if run.world > 1 else "python"
+    print(f"stopped: saved {last}; continue with: {launcher} {run.script} --resume {run.path}")
     unlock_run_folder(run)
     sys.exit(128 + received[0])
 
@@ -1085,6 +1196,8 @@ def backward_and_clip(loss, parameters, optimizer, scaler, max_grad_norm: float,
     clip. The clip acts on the true gradients, or with clip_scaled on the fp16-scaled ones (RL4CO)."""
     optimizer.zero_grad(set_to_none=True)
     scaler.scale(loss).backward()
+    if distributed():  # torchrun: every rank steps with the mean gradient of the global batch
+        average_gradients([p for group in optimizer.param_groups for p in group["params"]])
     if not clip_scaled:
         scaler.unscale_(optimizer)
     grad_norm = torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
@@ -1200,7 +1313,10 @@ def save_last(run: Run, args, loop: LoopState, generator, optimizer, scaler, wri
         "loop": loop.state_dict(),
         "rng": rng_state(generator),
     }
-    write_or_stop(run, writer, path, lambda: save_atomic(checkpoint, path))
+    if run.rank == 0:
+        write_or_stop(run, writer, path, lambda: save_atomic(checkpoint, path))
+    if run.world > 1:
+        dist.barrier()  # the other ranks go on once the checkpoint is on disk
 
 
 def save_best(run: Run, args, loop: LoopState, writer, **state_dicts) -> None:
@@ -1215,7 +1331,10 @@ def save_best(run: Run, args, loop: LoopState, writer, **state_dicts) -> None:
         "gradient_updates": loop.gradient_updates,
         "val_cost": loop.best_val_cost,
     }
-    write_or_stop(run, writer, path, lambda: save_atomic(checkpoint, path))
+    if run.rank == 0:
+        write_or_stop(run, writer, path, lambda: save_atomic(checkpoint, path))
+    if run.world > 1:
+        dist.barrier()  # load_best on every rank reads this file
 
 
 def load_best(run: Run, args, **kwargs):
@@ -1285,7 +1404,8 @@ def finish_run(run: Run, args, loop: LoopState, writer: SummaryWriter, best: dic
         "args": asdict(args),
     }
     path = os.path.join(run.path, "result.json")
-    write_or_stop(run, writer, path, lambda: write_atomic(path, lambda f: json.dump(result, f, indent=2), "w"))
+    if run.rank == 0:
+        write_or_stop(run, writer, path, lambda: write_atomic(path, lambda f: json.dump(result, f, indent=2), "w"))
     extra = "".join(f"{key} {value:.4f}, " for key, value in more.items())
     print(
         f"{run.env.name} {args.exp_name} seed {args.seed}: test cost {test_cost:.4f} ({extra}best epoch "
@@ -1294,3 +1414,6 @@ def finish_run(run: Run, args, loop: LoopState, writer: SummaryWriter, best: dic
     )
     writer.close()
     unlock_run_folder(run)
+    if run.world > 1:
+        dist.barrier()
+        dist.destroy_process_group()

@@ -40,7 +40,7 @@ import torch
 from common import evaluate, generate, index_instances, kool_dataset, mean_over_decisions, merge_minibatches, tour_cost
 from common import backward_and_clip, build_policy, check_args, fail, finish_run, install_stop_handlers, load_best
 from common import lock_run_folder, minibatch_count, open_writer, parse_args, restore, save_best, save_last, stop_run
-from common import Progress, update_is_finite
+from common import Progress, shard, stop_requested, update_is_finite
 
 
 @dataclass
@@ -183,7 +183,7 @@ if __name__ == "__main__":
         first_epochs = run.resumed["args"]["epochs"] if run.resumed else args.epochs
         args.temp_anneal_epochs = args.temp_anneal_fraction * first_epochs
     # GRADIENT UPDATES: K inner epochs over k minibatches per batch
-    args.num_minibatches = minibatch_count(args)
+    args.num_minibatches = minibatch_count(args, run.world)
     args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
     args.updates_per_batch = args.update_epochs * args.num_minibatches
     args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
@@ -230,6 +230,7 @@ if __name__ == "__main__":
             batch_start = time.time()
             batch_size = min(args.batch_size, args.train_size - batch_idx * args.batch_size)
             instance = generate(env, batch_size, device, generator)
+            instance, batch_size = shard(instance, run)  # torchrun: this rank's instances of the batch
 
             # ROLLOUT: G samples per instance at temperature T, without gradients, each minibatch (whole
             # groups) in a forward pass of its own: batch norm normalizes over one pass, so the old
@@ -291,7 +292,7 @@ if __name__ == "__main__":
                     )
                     for key, scalar in batch_stats.items():
                         stats[key].append(scalar.detach())
-            loop.instances += batch_size
+            loop.instances += batch_size * run.world
 
             # LOGGING (the .item() calls sync with the GPU once per batch)
             loop.epoch_costs.append(cost.mean().item())
@@ -309,7 +310,7 @@ if __name__ == "__main__":
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)
             progress.update(batch_idx + 1, loop.epoch_costs[-1])  # a line every 30 s or tenth of the epoch
-            if stop_signals:
+            if stop_requested(stop_signals):  # on any rank under torchrun
                 loop.epoch, loop.batch = epoch, batch_idx + 1
                 save_checkpoint()
                 stop_run(run, writer, stop_signals)

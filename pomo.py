@@ -30,6 +30,7 @@ import torch
 from common import Progress, evaluate, generate, kool_dataset, mean_over_decisions, tour_cost
 from common import backward_and_clip, build_policy, fail, finish_run, install_stop_handlers, load_best, lock_run_folder
 from common import open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
+from common import shard, stop_requested
 
 
 @dataclass
@@ -174,6 +175,7 @@ if __name__ == "__main__":
             batch_start = time.time()
             batch_size = min(args.batch_size, args.train_size - batch_idx * args.batch_size)
             instance = generate(env, batch_size, device, generator)
+            instance, batch_size = shard(instance, run)  # torchrun: this rank's instances of the batch
 
             # ROLLOUT: encode once with gradients, sample without building a graph, then score the
             # sampled actions with gradients in one parallel pass (cheaper than a graph per step).
@@ -195,7 +197,7 @@ if __name__ == "__main__":
                 scaler.step(optimizer)  # optimizer.step() at the current loss scale
                 loop.gradient_updates += 1
             scaler.update()
-            loop.instances += batch_size
+            loop.instances += batch_size * run.world
 
             # LOGGING (the .item() calls sync with the GPU once per batch)
             loop.epoch_costs.append(cost.mean().item())
@@ -216,7 +218,7 @@ if __name__ == "__main__":
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)
             progress.update(batch_idx + 1, loop.epoch_costs[-1])  # a line every 30 s or tenth of the epoch
-            if stop_signals:
+            if stop_requested(stop_signals):  # on any rank under torchrun
                 loop.epoch, loop.batch = epoch, batch_idx + 1
                 save_checkpoint()
                 stop_run(run, writer, stop_signals)

@@ -43,7 +43,7 @@ from common import Encoder, evaluate, generate, index_instances, kool_dataset, m
 from common import tour_cost
 from common import backward_and_clip, build_policy, check_args, finish_run, install_stop_handlers, load_best
 from common import lock_run_folder, minibatch_count, open_writer, parse_args, restore, save_best, save_last, stop_run
-from common import Progress, update_is_finite
+from common import Progress, shard, stop_requested, update_is_finite
 
 
 @dataclass
@@ -202,7 +202,7 @@ if __name__ == "__main__":
     check_args(args, ["clip_coef", "critic_hidden"], lambda v: v > 0, "a number > 0")
     check_args(args, ["vf_coef", "ent_coef"], lambda v: v >= 0, "a number >= 0")
     # GRADIENT UPDATES: K inner epochs over k minibatches per batch
-    args.num_minibatches = minibatch_count(args)
+    args.num_minibatches = minibatch_count(args, run.world)
     args.num_batches_per_epoch = math.ceil(args.train_size / args.batch_size)
     args.updates_per_batch = args.update_epochs * args.num_minibatches
     args.total_gradient_updates = args.epochs * args.num_batches_per_epoch * args.updates_per_batch
@@ -263,6 +263,7 @@ if __name__ == "__main__":
                 instance = index_instances(train_set, slice(first, first + batch_size))
             else:
                 instance = generate(env, batch_size, device, generator)
+            instance, batch_size = shard(instance, run)  # torchrun: this rank's instances of the batch
 
             # ROLLOUT: one sample per instance at T = 1, without gradients, each minibatch in a forward
             # pass of its own: batch norm normalizes over one pass, so the old log-likelihoods and values
@@ -336,7 +337,7 @@ if __name__ == "__main__":
                     )
                     for key, scalar in batch_stats.items():
                         stats[key].append(scalar.detach())
-            loop.instances += batch_size
+            loop.instances += batch_size * run.world
 
             # LOGGING (the .item() calls sync with the GPU once per batch)
             loop.epoch_costs.append(cost.mean().item())
@@ -354,7 +355,7 @@ if __name__ == "__main__":
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)
             progress.update(batch_idx + 1, loop.epoch_costs[-1])  # a line every 30 s or tenth of the epoch
-            if stop_signals:
+            if stop_requested(stop_signals):  # on any rank under torchrun
                 loop.epoch, loop.batch = epoch, batch_idx + 1
                 save_checkpoint()
                 stop_run(run, writer, stop_signals)

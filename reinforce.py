@@ -31,6 +31,7 @@ import torch
 from common import Progress, evaluate, generate, kool_dataset, mean_over_decisions, tour_cost
 from common import backward_and_clip, build_policy, check_args, fail, finish_run, install_stop_handlers, load_best
 from common import lock_run_folder, open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
+from common import global_mean, shard, stop_requested
 
 
 @dataclass
@@ -176,7 +177,7 @@ class RolloutBaseline:
         alpha = warmup_alpha(epoch, self.args.bl_warmup_epochs)
         rollout = ema = 0.0
         if alpha < 1.0:
-            self.ema = ema = exponential_baseline(self.ema, cost.mean(), self.args.bl_ema_beta)
+            self.ema = ema = exponential_baseline(self.ema, global_mean(cost.mean()), self.args.bl_ema_beta)
         if alpha > 0.0:
             with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.amp_dtype is not None):
                 actions = self.policy.greedy(instance).actions  # (B, 1, T)
@@ -277,6 +278,7 @@ if __name__ == "__main__":
             batch_start = time.time()
             batch_size = min(args.batch_size, args.train_size - batch_idx * args.batch_size)
             instance = generate(env, batch_size, device, generator)
+            instance, batch_size = shard(instance, run)  # torchrun: this rank's instances of the batch
 
             # ROLLOUT: encode once with gradients, sample without building a graph, then score the
             # sampled actions with gradients in one parallel pass (cheaper than a graph per step).
@@ -298,7 +300,7 @@ if __name__ == "__main__":
                 scaler.step(optimizer)  # optimizer.step() at the current loss scale
                 loop.gradient_updates += 1
             scaler.update()
-            loop.instances += batch_size
+            loop.instances += batch_size * run.world
 
             # LOGGING (the .item() calls sync with the GPU once per batch)
             loop.epoch_costs.append(cost.mean().item())
@@ -319,7 +321,7 @@ if __name__ == "__main__":
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)
             progress.update(batch_idx + 1, loop.epoch_costs[-1])  # a line every 30 s or tenth of the epoch
-            if stop_signals:
+            if stop_requested(stop_signals):  # on any rank under torchrun
                 loop.epoch, loop.batch = epoch, batch_idx + 1
                 save_checkpoint()
                 stop_run(run, writer, stop_signals)

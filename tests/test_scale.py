@@ -9,6 +9,8 @@ import subprocess
 import sys
 import time
 
+import torch
+
 import pytest
 
 from benchmarks import grid as grid_module
@@ -165,3 +167,103 @@ def test_gpu_check_runs_its_steps_at_toy_size_on_the_cpu(tmp_path):
     assert report["errors"] == [] and report["throughput"] and report["greedy_eval"]
     first = report["throughput"][0]
     assert first["algo"] == "reinforce" and first["ms_per_batch"] > 0 and first["peak_memory_mb"] > 0
+
+
+# -- data parallel: torchrun, gloo on the CPU -----------------------------------------------------------
+
+
+def _gradient_setup(normalization):
+    from common import AttentionModel, generate, make_env
+
+    torch.manual_seed(0)
+    env = make_env("tsp10")
+    policy = AttentionModel(env, embed_dim=32, n_layers=2, n_heads=4, normalization=normalization)
+    instance = generate(env, 8, "cpu", torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        actions = policy.sample(instance, 4, multistart=True, need_log_likelihood=False).actions  # (8, 4, 10)
+    return policy, instance, actions
+
+
+def _pomo_gradients(policy, instance, actions):
+    from common import backward_and_clip, tour_cost
+    from pomo import pomo_loss
+
+    scored = policy.score(instance, actions, multistart=True)
+    loss, _ = pomo_loss(tour_cost(policy.env, instance, actions), scored.log_likelihood)
+    optimizer = torch.optim.SGD(policy.parameters(), lr=0.0)
+    backward_and_clip(loss, policy.parameters(), optimizer, torch.amp.GradScaler("cpu", enabled=False), 1e9)
+    return [p.grad.clone() for p in policy.parameters()]
+
+
+def _rank_gradients(rank, world, init_file, normalization, out):
+    import torch.distributed as dist
+
+    from common import index_instances
+
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    policy, instance, actions = _gradient_setup(normalization)
+    rows = slice(rank * 8 // world, (rank + 1) * 8 // world)  # this rank's shard, as common.shard takes it
+    grads = _pomo_gradients(policy, index_instances(instance, rows), actions[rows])
+    torch.save(grads, f"{out}.{rank}")
+    dist.destroy_process_group()
+
+
+@pytest.mark.parametrize("normalization", ["instance", "batch"])
+def test_the_averaged_gradient_of_two_ranks_is_the_single_process_gradient(tmp_path, normalization):
+    """Each rank scores its half of the batch; backward_and_clip averages the gradients over the ranks.
+    With instance norm that is exactly the one-process gradient of the whole batch (the loss is a mean
+    over equal halves). Batch norm normalizes over each rank's half: close, not equal (README)."""
+    import torch.multiprocessing as mp
+
+    out = str(tmp_path / "grads")
+    mp.spawn(_rank_gradients, args=(2, str(tmp_path / "init"), normalization, out), nprocs=2)
+    rank0, rank1 = torch.load(f"{out}.0"), torch.load(f"{out}.1")
+    single = _pomo_gradients(*_gradient_setup(normalization))
+    assert all(torch.equal(a, b) for a, b in zip(rank0, rank1))  # every rank takes the same step
+    gap = max((a - b).abs().max().item() for a, b in zip(rank0, single))
+    scale = max(b.abs().max().item() for b in single)
+    if normalization == "instance":
+        assert gap <= 1e-6 * max(scale, 1.0)
+    else:
+        assert gap > 1e-4 * scale  # per-rank batch statistics change the gradient
+
+
+def torchrun(*flags, timeout=240):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", *flags]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", ["grpo.py", "reinforce.py"])
+def test_a_two_rank_run_counts_and_resumes_like_a_one_rank_run(tmp_path, script):
+    tiny = ["--env", "tsp10", "--n-layers", "2", "--embed-dim", "32", "--n-heads", "4", "--batch-size", "64",
+            "--train-size", "256", "--val-size", "64", "--test-size", "64", "--device", "cpu"]  # fmt: skip
+    if script == "reinforce.py":
+        tiny += ["--bl-eval-size", "64"]
+    first = torchrun(script, *tiny, "--epochs", "1", "--run-dir", str(tmp_path / "two"))
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    assert first.stdout.count("test cost") == 1  # rank 0 alone prints
+    (run_path,) = glob.glob(str(tmp_path / "two" / "*"))
+    resumed = torchrun(script, "--resume", run_path, "--epochs", "2")
+    assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
+    one = subprocess.run([sys.executable, script, *tiny, "--epochs", "2", "--run-dir", str(tmp_path / "one")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=240)  # fmt: skip
+    assert one.returncode == 0, one.stderr
+    (one_path,) = glob.glob(str(tmp_path / "one" / "*"))
+    with open(os.path.join(run_path, "result.json")) as f:
+        two_ranks = json.load(f)
+    with open(os.path.join(one_path, "result.json")) as f:
+        one_rank = json.load(f)
+    planned = 2 * 4 * (8 if script == "grpo.py" else 1)  # 2 epochs x 4 batches x updates per batch
+    assert two_ranks["gradient_updates"] == one_rank["gradient_updates"] == planned  # counted once
+    assert two_ranks["instances"] == one_rank["instances"] == 2 * 256
+    assert two_ranks["args"]["total_gradient_updates"] == planned
+    if script == "reinforce.py":  # the baseline's t-test set was scored on both ranks and gathered whole
+        baseline = torch.load(os.path.join(run_path, "last.pt"), weights_only=True)["baseline"]
+        assert baseline["eval_costs"].shape == (64,) and len(baseline["eval_set"]["locs"]) == 64
+
+
+def test_torchrun_refuses_a_batch_that_does_not_split_evenly(tmp_path):
+    proc = torchrun("pomo.py", "--env", "tsp10", "--batch-size", "63", "--device", "cpu", "--run-dir", str(tmp_path))
+    assert proc.returncode != 0 and "expected every batch to be a multiple of 2" in proc.stderr
