@@ -2,7 +2,8 @@
 # The numbers of the README's table of shipped checkpoints, written next to each best.pt:
 # greedy, x8 augmentation and POMO's multi-start on the first 1000 of Kool's test set, with
 # per-instance gaps to the reference solver (results/reference/, benchmarks/reference_solver.py);
-# the tsp50 / cvrp50 checkpoints on Kool's 100-node sets (generalization) and on TSPLIB / CVRPLIB.
+# each checkpoint on Kool's set of the next size (generalization; gaps to the reference where it has one,
+# else to the published mean), and the tsp50 / cvrp50 checkpoints on TSPLIB / CVRPLIB.
 #   bash checkpoints/evaluate.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -12,8 +13,9 @@ for env in tsp20 cvrp20 tsp50 cvrp50; do
 done
 for pair in tsp20:tsp50 tsp50:tsp100 cvrp20:cvrp50 cvrp50:cvrp100; do
   trained=${pair%%:*} target=${pair##*:}
+  reference=results/reference/${target}_test.json
   python -m benchmarks.evaluate checkpoints/$trained/best.pt --env $target --test-size 1000 --modes greedy aug \
-    --json > checkpoints/$trained/on_${target}.jsonl
+    $([ -f $reference ] && echo --reference $reference) --json > checkpoints/$trained/on_${target}.jsonl
 done
 python -m benchmarks.evaluate checkpoints/tsp50/best.pt --files data/tsplib/*.tsp --modes greedy aug aug_multistart \
   --json > checkpoints/tsp50/tsplib.jsonl

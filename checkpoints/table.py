@@ -1,0 +1,51 @@
+"""The README's table of the shipped checkpoints, from the files checkpoints/evaluate.sh writes.
+
+python checkpoints/table.py
+"""
+
+import json
+import os
+
+import torch
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+NEXT = {"tsp20": "tsp50", "tsp50": "tsp100", "cvrp20": "cvrp50", "cvrp50": "cvrp100"}
+
+
+def rows(path):
+    with open(path) as f:
+        return {row["mode"]: row for row in map(json.loads, f)}
+
+
+def cell(row):
+    return f"{row['mean_cost']:.3f} ({row['gap_percent']:.2f}%)"
+
+
+print("| checkpoint | trained | greedy | x8 aug | multistart (N) | x8 aug x N | reference (first 1000) |")
+print("|---|---|---|---|---|---|---|")
+for env in ("tsp20", "tsp50", "cvrp20", "cvrp50"):
+    folder = os.path.join(HERE, env)
+    if not os.path.exists(os.path.join(folder, "test1000.jsonl")):
+        continue
+    with open(os.path.join(folder, "result.json")) as f:
+        result = json.load(f)
+    test = rows(os.path.join(folder, "test1000.jsonl"))
+    with open(os.path.join(os.path.dirname(HERE), "results", "reference", f"{env}_test.json")) as f:
+        reference = json.load(f)
+    ref_mean = sum(reference["costs"][:1000]) / 1000
+    best = torch.load(os.path.join(folder, "best.pt"), map_location="cpu", weights_only=True)
+    trained = (
+        f"{result['algorithm'].upper()}, {result['wall_time_s'] / 60:.0f} min: {result['gradient_updates']:,} updates, "
+        f"{result['instances'] / 1000:.0f}K instances; best at epoch {best['epoch']} ({best['gradient_updates']:,} updates)"
+    )
+    modes = " | ".join(cell(test[m]) for m in ("greedy", "aug", "multistart", "aug_multistart"))
+    print(f"| `checkpoints/{env}/best.pt` | {trained} | {modes} | {ref_mean:.4f} {reference['solver']} |")
+print()
+print("| checkpoint | tested on | greedy | x8 aug | gap against |")
+print("|---|---|---|---|---|")
+for env, target in NEXT.items():
+    path = os.path.join(HERE, env, f"on_{target}.jsonl")
+    if os.path.exists(path):
+        test = rows(path)
+        against = test["greedy"]["gap_against"]
+        print(f"| {env} | {target} (first 1000) | {cell(test['greedy'])} | {cell(test['aug'])} | {against} |")
