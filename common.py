@@ -1092,15 +1092,19 @@ def run_folder_holder(path: str) -> Optional[str]:
 
 def restore(run: Run, generator: torch.Generator, optimizer, scaler, **modules) -> LoopState:
     """A new run: a fresh LoopState. A resumed one: each module (model=policy, critic=...) from its
-    key in last.pt, the optimizer, the scaler, every random state and the loop state."""
-    if run.resumed is None:
-        return LoopState()
-    for key, module in modules.items():
-        module.load_state_dict(run.resumed[key])
-    optimizer.load_state_dict(run.resumed["optimizer"])
-    scaler.load_state_dict(run.resumed["scaler"])
-    set_rng_state(run.resumed["rng"], generator)
-    return LoopState(**run.resumed["loop"])
+    key in last.pt, the optimizer, the scaler, every random state and the loop state. Under torchrun
+    ranks > 0 then reseed their sampling noise (the instance generator stays rank 0's, shared)."""
+    loop = LoopState()
+    if run.resumed is not None:
+        for key, module in modules.items():
+            module.load_state_dict(run.resumed[key])
+        optimizer.load_state_dict(run.resumed["optimizer"])
+        scaler.load_state_dict(run.resumed["scaler"])
+        set_rng_state(run.resumed["rng"], generator)
+        loop = LoopState(**run.resumed["loop"])
+    if run.rank > 0:  # its own Gumbel noise and minibatch order: torch's seed, the rank, where the run stands
+        torch.manual_seed(torch.initial_seed() + 1_000_003 * run.rank + loop.gradient_updates)
+    return loop
 
 
 class RunWriter(SummaryWriter):
