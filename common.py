@@ -1169,11 +1169,16 @@ def open_writer(run: Run, args, loop: LoopState) -> SummaryWriter:
 def install_stop_handlers() -> list:
     """SIGINT/SIGTERM (Ctrl-C, a preempted node) append to the returned list; the loop then stops
     at the end of the batch with last.pt saved (`stop_run`). A second signal stops at once."""
-    received = []
+    received, first = [], []
 
     def request_stop(signum, frame):
-        if received:
+        # Under torchrun a Ctrl-C reaches a worker twice (the terminal's SIGINT, then the agent's
+        # SIGTERM): a second signal within 2 s is that echo, not a request to stop at once.
+        if received and (int(os.environ.get("WORLD_SIZE", "1")) == 1 or time.time() - first[0] > 2.0):
             raise KeyboardInterrupt
+        if received:
+            return
+        first.append(time.time())
         received.append(signum)
         print(
             f"{signal.Signals(signum).name} received: stopping after this batch (send again to stop at once)",
@@ -1230,10 +1235,15 @@ def update_is_finite(loss, grad_norm, scaler, loop: LoopState, max_in_a_row: int
     skipped instead of poisoning the weights, and counted. Under fp16 a finite loss with non-finite
     gradients is an overflow (the GradScaler halves its scale), fatal once the scale has collapsed;
     anything else is a skipped update, fatal after max_in_a_row in a row. One host sync."""
-    if torch.isfinite(loss) and torch.isfinite(grad_norm):
+    loss_ok = torch.isfinite(loss)
+    if distributed():  # torchrun: decide together (the gradient is shared, each rank's loss is its own)
+        loss_ok = loss_ok.float()
+        dist.all_reduce(loss_ok, op=dist.ReduceOp.MIN)
+        loss_ok = loss_ok.bool()
+    if loss_ok and torch.isfinite(grad_norm):
         loop.skips_in_a_row = 0
         return True
-    if scaler.is_enabled() and torch.isfinite(loss):
+    if scaler.is_enabled() and loss_ok:
         loop.scaler_skips += 1
         check_loss_scale(scaler, loop.scaler_skips, f"epoch {epoch}, batch {batch}")
         return False

@@ -117,11 +117,12 @@ def evaluate_files(parser, policy, opts) -> None:
                 "gaps_percent": gaps,
             }
         )
-    mean_gap = {m: sum(r["gaps_percent"][m] for r in rows) / len(rows) for m in opts.modes}
+    known = [r for r in rows if r["optimum"]]  # the mean gap is over the instances with a known optimum
+    mean_gap = {m: sum(r["gaps_percent"][m] for r in known) / len(known) if known else float("nan") for m in opts.modes}
     if opts.json:
         for row in rows:
             print(json.dumps(row))
-        print(json.dumps({"mean_gap_percent": mean_gap, "instances": len(rows)}))
+        print(json.dumps({"mean_gap_percent": mean_gap, "instances": len(rows), "with_optimum": len(known)}))
         return
     print(f"{opts.checkpoint} ({policy.env.name} policy): cost (gap to the published optimum)")
     print("| instance | nodes | optimum | " + " | ".join(opts.modes) + " |\n|---|---|---|" + "---|" * len(opts.modes))
@@ -129,18 +130,25 @@ def evaluate_files(parser, policy, opts) -> None:
         cells = " | ".join(f"{row['costs'][m]:.0f} ({row['gaps_percent'][m]:.2f}%)" for m in opts.modes)
         optimum = "-" if row["optimum"] is None else f"{row['optimum']:g}"
         print(f"| {row['name']} | {row['nodes']} | {optimum} | {cells} |")
-    print("| mean gap | | | " + " | ".join(f"{mean_gap[m]:.2f}%" for m in opts.modes) + " |")
+    print(
+        f"| mean gap ({len(known)} of {len(rows)} with an optimum) | | | "
+        + " | ".join(f"{mean_gap[m]:.2f}%" for m in opts.modes)
+        + " |"
+    )
 
 
-def read_reference(parser, path: str, size: int) -> torch.Tensor:
+def read_reference(parser, path: str, size: int, env_name: str) -> torch.Tensor:
     try:
         with open(path) as f:
-            reference = torch.tensor([float(c) for c in json.load(f)["costs"]], dtype=torch.float64)
+            data = json.load(f)
+        reference = torch.tensor([float(c) for c in data["costs"]], dtype=torch.float64)
     except (OSError, ValueError, KeyError, TypeError) as error:  # JSONDecodeError is a ValueError
         parser.error(
             f"--reference {path}: cannot read it ({type(error).__name__}: {error}); expected JSON "
             '{"costs": [...]} as benchmarks/reference_solver.py writes'
         )
+    if data.get("env", env_name) != env_name:
+        parser.error(f"--reference {path} holds references for {data['env']}, not for the test set of {env_name}")
     if len(reference) < size:
         parser.error(f"--reference has {len(reference)} costs, fewer than --test-size {size}")
     return reference
@@ -179,7 +187,7 @@ def main():
         parser.error(f"--num-starts {opts.num_starts} is invalid for {env.name}: expected 0 (all) or 1..{env.num_loc}")
     num_starts = opts.num_starts or env.num_loc
     data = kool_dataset(env, "test", opts.test_size)
-    reference = read_reference(parser, opts.reference, opts.test_size) if opts.reference else None
+    reference = read_reference(parser, opts.reference, opts.test_size, env.name) if opts.reference else None
     rows = []
     for mode in opts.modes:
         per_instance = trajectories_per_instance(mode, env.num_loc, num_starts, opts.num_samples)

@@ -32,10 +32,11 @@ the grid exits 1 at the end and names it.
 
 Slurm. `--slurm FILE` writes a job array with one task per selected run: task i runs
 `python -m benchmarks.grid ... --index i`, which becomes the training script itself (exec). The array
-asks Slurm for SIGTERM 120 s before the time limit (`--signal=B:TERM@120`); the batch shell passes it
-to the run, which saves last.pt and exits, and the task requeues itself (`scontrol requeue`, with
-`--requeue` so preempted tasks come back too). Started again, the task resumes from last.pt; a task
-whose run has finished exits at once.
+asks Slurm for SIGUSR1 120 s before the time limit (`--signal=B:USR1@120`); the batch shell sends
+SIGTERM to the run, which saves last.pt and exits, and the task requeues itself (`scontrol requeue`;
+`--requeue` lets Slurm bring preempted tasks back too). Started again, the task resumes from last.pt;
+a task whose run has finished exits at once. `scancel` (SIGTERM) also saves last.pt but does not
+requeue: the task stops for good.
 """
 
 import argparse
@@ -205,7 +206,11 @@ def run_queue(root: str, runs: list, opts, slots: list) -> list:
                     if (device or ("cuda" if torch.cuda.is_available() else "cpu")) == "cpu":
                         env.setdefault("OMP_NUM_THREADS", str(threads))  # K runs share the cores
                     with open(log_path, "a") as log:
-                        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
+                        # A session of its own: a Ctrl-C in the terminal reaches the grid alone, which passes one
+                        # SIGTERM on (two signals would stop a run at once, without last.pt).
+                        proc = subprocess.Popen(
+                            cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
+                        )
                     active[slot] = (proc, name, log_path)
                     where = f" on {device}" if device else ""
                     print(
@@ -246,24 +251,30 @@ def slurm_script(opts, root: str, total: int) -> str:
         *([f"#SBATCH --partition={opts.slurm_partition}"] if opts.slurm_partition else []),
         "#SBATCH --requeue",
         "#SBATCH --open-mode=append",
-        "#SBATCH --signal=B:TERM@120",
+        "#SBATCH --signal=B:USR1@120",
         f"#SBATCH --output={logs}/%A_%a.out",
         f"# Written by: python -m benchmarks.grid {shlex.join(sys.argv[1:])}",
         "# Task i trains run i of the grid's plan (python -m benchmarks.grid ... --index i). 120 s before the",
-        "# time limit Slurm sends SIGTERM to this shell, which passes it on: the run saves last.pt and exits;",
-        "# the task then requeues itself and, started again, resumes from last.pt. A finished run exits at once.",
+        "# time limit Slurm sends SIGUSR1 to this shell, which sends SIGTERM to the run: it saves last.pt and",
+        "# exits, and the task requeues itself; started again, it resumes from last.pt (a finished run exits at",
+        "# once). scancel's SIGTERM is passed on the same way, without a requeue: the task stops for good.",
         f"cd {shlex.quote(ROOT)}",
         f'{shlex.join(grid)} --index "$SLURM_ARRAY_TASK_ID" &',
         "child=$!",
-        "requeue() {",
+        "stop_run() {",
         '  kill -TERM "$child" 2>/dev/null',
         '  wait "$child"',
-        '  echo "SIGTERM: last.pt saved, requeueing ${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}"',
+        "}",
+        "requeue() {",
+        "  stop_run",
+        '  echo "time limit near: last.pt saved, requeueing ${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}"',
         '  scontrol requeue "${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}"',
         "  exit 0",
         "}",
-        "trap requeue TERM",
-        'wait "$child"  # a SIGTERM interrupts this wait and runs requeue',
+        "trap requeue USR1",
+        "trap 'stop_run; exit 143' TERM",
+        'wait "$child"  # a signal interrupts this wait and runs its trap',
+        "exit $?",
     ]
     return "\n".join(lines) + "\n"
 

@@ -131,7 +131,7 @@ def read_pickle(path: str) -> list:
                 inst = FileInstance(
                     f"{_stem(path)}[{i}]", "tsp", coords, None, None, list(range(len(coords))), "float", path
                 )
-        except (TypeError, ValueError) as error:
+        except (TypeError, ValueError, OverflowError, IndexError) as error:
             raise InstanceError(
                 f"{where}: expected a list of [x, y] (TSP) or (depot, customers, demands, capacity) (CVRP) ({error})"
             ) from None
@@ -160,37 +160,47 @@ def read_npz(path: str) -> list:
         raise InstanceError(
             f"{path}: no 'locs' array: expected RL4CO's keys (locs; CVRP: depot, locs, demand, capacity)"
         )
-    locs = np.asarray(data["locs"], float)
-    if locs.ndim == 2:
-        locs = locs[None]  # one instance
-    problem = "cvrp" if "demand" in data else "tsp"
-    instances = []
-    for i in range(len(locs)):
-        where = f"{path}, instance {i}"
-        if problem == "tsp":
-            inst = FileInstance(
-                f"{_stem(path)}[{i}]", "tsp", locs[i], None, None, list(range(locs.shape[1])), "float", path
+    arrays = {}
+    for key, value in data.items():
+        try:
+            arrays[key] = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise InstanceError(f"{path}: '{key}' is not numeric (dtype {value.dtype})") from None
+    locs = arrays["locs"][None] if arrays["locs"].ndim == 2 else arrays["locs"]  # one instance, or N
+    if locs.ndim != 3 or locs.shape[-1] != 2:
+        raise InstanceError(f"{path}: 'locs' must be (N, n, 2) or (n, 2), got shape {arrays['locs'].shape}")
+    count, n = locs.shape[:2]
+    if "demand" not in arrays:
+        return [
+            FileInstance(f"{_stem(path)}[{i}]", "tsp", locs[i], None, None, list(range(n)), "float", path)
+            for i in range(count)
+        ]
+    allowed = {"depot": [(count, 2)], "demand": [(count, n)], "capacity": [(count,), (count, 1), (), (1,)]}
+    for key, shapes in allowed.items():
+        if key not in arrays:
+            raise InstanceError(
+                f"{path}: a CVRP .npz needs 'depot', 'locs', 'demand' and 'capacity'; '{key}' is missing"
             )
-        else:
-            if "depot" not in data or "capacity" not in data:
-                raise InstanceError(f"{path}: a CVRP .npz needs 'depot' and 'capacity' beside 'locs' and 'demand'")
-            depot = np.asarray(data["depot"], float).reshape(-1, 2)
-            demand = np.asarray(data["demand"], float).reshape(len(locs), -1)
-            capacity = np.broadcast_to(np.asarray(data["capacity"], float).reshape(-1), (len(locs),))
-            coords = np.vstack([depot[i][None], locs[i]])
-            inst = FileInstance(
-                f"{_stem(path)}[{i}]",
-                "cvrp",
-                coords,
-                np.concatenate([[0.0], demand[i]]),
-                float(capacity[i]),
-                list(range(len(coords))),
-                "float",
-                path,
+        if arrays[key].shape not in shapes:
+            raise InstanceError(
+                f"{path}: '{key}' must have shape {' or '.join(map(str, shapes))} for 'locs' {locs.shape}, "
+                f"got {arrays[key].shape}"
             )
-        _check_shapes(inst, where)
-        instances.append(inst)
-    return instances
+    depot, demand = arrays["depot"], arrays["demand"]
+    capacity = np.broadcast_to(arrays["capacity"].reshape(-1), (count,))
+    return [
+        FileInstance(
+            f"{_stem(path)}[{i}]",
+            "cvrp",
+            np.vstack([depot[i][None], locs[i]]),
+            np.concatenate([[0.0], demand[i]]),
+            float(capacity[i]),
+            list(range(n + 1)),
+            "float",
+            path,
+        )
+        for i in range(count)
+    ]
 
 
 SECTIONS = ("NODE_COORD_SECTION", "DEMAND_SECTION", "DEPOT_SECTION")
@@ -200,7 +210,7 @@ DISTANCES = ("EUC_2D", "CEIL_2D")
 def read_tsplib(path: str) -> list:
     """One TSPLIB .tsp (TYPE TSP) or CVRPLIB .vrp (TYPE CVRP) instance."""
     header, rows, section = {}, {name: [] for name in SECTIONS}, None
-    with open(path, errors="replace") as f:
+    with open(path, encoding="utf-8-sig", errors="replace") as f:  # -sig: a byte-order mark is not a line
         lines = f.read().splitlines()
     for number, raw in enumerate(lines, 1):
         line, where = raw.strip(), f"{path}:{number}"
@@ -225,7 +235,9 @@ def read_tsplib(path: str) -> list:
             width = {"NODE_COORD_SECTION": 3, "DEMAND_SECTION": 2, "DEPOT_SECTION": 1}[section]
             if len(values) != width:
                 raise InstanceError(f"{where}: expected {width} numbers per line in {section}, got {raw!r}")
-            rows[section].append((number, values))
+            if not (math.isfinite(values[0]) and values[0] == int(values[0])):
+                raise InstanceError(f"{where}: expected an integer node id first in {section}, got {raw!r}")
+            rows[section].append((number, [int(values[0])] + values[1:]))
     name = header.get("NAME", _stem(path))
     kind = header.get("TYPE", "").split()[0].upper() if header.get("TYPE") else ""
     if kind not in ("TSP", "CVRP"):
@@ -334,10 +346,20 @@ def solution_in_file_ids(inst: FileInstance, actions) -> list:
 # -- writers (round trips, and conversion between formats) ------------------------------------------
 
 
+def _number(value: float) -> str:
+    """An integer as an integer, anything else exactly (repr)."""
+    return str(int(value)) if float(value).is_integer() else repr(float(value))
+
+
 def write_tsplib(path: str, inst: FileInstance) -> None:
     """.tsp for TSP, .vrp for CVRP; float coordinates written exactly (repr)."""
     kind = "TSP" if inst.problem == "tsp" else "CVRP"
-    distance = inst.distance if inst.distance in DISTANCES else "EUC_2D"
+    if inst.distance not in DISTANCES:  # TSPLIB rounds every edge: unit-square costs would become 0 or 1
+        raise ValueError(
+            f"{inst.name}: distance {inst.distance!r} has no TSPLIB form (EUC_2D rounds each edge): write .pkl "
+            "or .npz, or scale the coordinates and pass inst._replace(distance='EUC_2D')"
+        )
+    distance = inst.distance
     lines = [
         f"NAME : {inst.name}",
         f"TYPE : {kind}",
@@ -345,12 +367,12 @@ def write_tsplib(path: str, inst: FileInstance) -> None:
         f"EDGE_WEIGHT_TYPE : {distance}",
     ]
     if kind == "CVRP":
-        lines.append(f"CAPACITY : {inst.capacity:g}")
+        lines.append(f"CAPACITY : {_number(inst.capacity)}")
     lines.append("NODE_COORD_SECTION")
     lines += [f"{node} {x!r} {y!r}" for node, (x, y) in zip(inst.node_ids, inst.coords.tolist())]
     if kind == "CVRP":
         lines.append("DEMAND_SECTION")
-        lines += [f"{node} {d:g}" for node, d in zip(inst.node_ids, inst.demand.tolist())]
+        lines += [f"{node} {_number(d)}" for node, d in zip(inst.node_ids, inst.demand.tolist())]
         lines += ["DEPOT_SECTION", f"{inst.node_ids[0]}", "-1"]
     with open(path, "w") as f:
         f.write("\n".join(lines + ["EOF"]) + "\n")

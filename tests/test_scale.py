@@ -40,10 +40,10 @@ def test_slurm_array_has_one_task_per_run_the_signal_and_the_requeue(tmp_path):
     runs = grid_module.select(grid_module.grid("smoke"), ["algo=pomo,grpo"])
     text = script.read_text()
     assert f"#SBATCH --array=0-{len(runs) - 1}%3\n" in text and len(runs) == 9
-    for line in ("#SBATCH --time=02:00:00", "#SBATCH --requeue", "#SBATCH --signal=B:TERM@120", "#SBATCH --gres=gpu:1"):
+    for line in ("#SBATCH --time=02:00:00", "#SBATCH --requeue", "#SBATCH --signal=B:USR1@120", "#SBATCH --gres=gpu:1"):
         assert line + "\n" in text
     assert "--only algo=pomo,grpo '--flags=--dtype fp32' --index \"$SLURM_ARRAY_TASK_ID\" &" in text
-    assert 'scontrol requeue "${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}"' in text and "trap requeue TERM" in text
+    assert 'scontrol requeue "${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}"' in text and "trap requeue USR1" in text
     assert f"a job array of {len(runs)} tasks" in proc.stdout
 
 
@@ -79,12 +79,13 @@ def test_grid_runs_two_at_a_time_from_a_queue_and_skips_them_after(tmp_path):
 
 @pytest.mark.slow
 def test_a_slurm_task_saves_requeues_and_resumes_to_completion(tmp_path):
-    """The array task's shell as Slurm runs it: SIGTERM (what --signal=B:TERM@120 sends before the time
-    limit) mid-run reaches the training script, which saves last.pt; the task calls scontrol requeue
-    (a stand-in here records the call); the requeued task resumes and finishes the run."""
+    """The array task's shell as Slurm runs it. SIGUSR1 (what --signal=B:USR1@120 sends before the time
+    limit) mid-run reaches the training script as SIGTERM: it saves last.pt, and the task calls scontrol
+    requeue (a stand-in here records the call). The requeued task resumes; a SIGTERM (scancel) saves
+    and stops it without a requeue; started again, it finishes the run with every update counted once."""
     root, script = str(tmp_path / "g"), str(tmp_path / "grid.sbatch")
     only = ["--only", "algo=pomo", "env=tsp10", "seed=42"]
-    subprocess.run(grid_cmd("--root", root, *only, "--slurm", script, "--flags=--train-size 12800"), cwd=ROOT,
+    subprocess.run(grid_cmd("--root", root, *only, "--slurm", script, "--flags=--train-size 25600"), cwd=ROOT,
                    check=True, capture_output=True)  # fmt: skip
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
@@ -97,26 +98,41 @@ def test_a_slurm_task_saves_requeues_and_resumes_to_completion(tmp_path):
         "SLURM_ARRAY_JOB_ID": "7",
         "SLURM_ARRAY_TASK_ID": "0",
     }
-    task = subprocess.Popen(
-        ["bash", script], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
-    deadline = time.time() + 120
-    while not glob.glob(os.path.join(root, "*", "*", "last.pt")):  # written at the end of epoch 0 of 2
-        assert time.time() < deadline and task.poll() is None, "the run ended before epoch 0 did"
-        time.sleep(0.05)
-    task.send_signal(signal.SIGTERM)
-    output = task.communicate(timeout=120)[0]
-    assert task.returncode == 0, output
+
+    def start(n):
+        log = open(tmp_path / f"start{n}.log", "w")
+        return subprocess.Popen(["bash", script], cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT), log.name
+
+    def wait_for(condition, task):
+        deadline = time.time() + 120
+        while not condition():
+            assert time.time() < deadline and task.poll() is None, "the task ended too early"
+            time.sleep(0.05)
+
+    task, log = start(1)
+    wait_for(lambda: glob.glob(os.path.join(root, "*", "*", "last.pt")), task)  # the end of epoch 0 of 2
+    task.send_signal(signal.SIGUSR1)
+    assert task.wait(timeout=120) == 0
+    output = open(log).read()
     assert "SIGTERM received: stopping after this batch" in output and "requeueing 7_0" in output
     assert (tmp_path / "scontrol.calls").read_text() == "requeue 7_0\n"
     assert results(root) == {}  # stopped mid-run: last.pt, no result yet
-    requeued = subprocess.run(["bash", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
-    assert requeued.returncode == 0, requeued.stdout + requeued.stderr
-    assert "--resume" in requeued.stdout and "resuming" in requeued.stdout
+
+    task, log = start(2)  # the requeued task resumes; then scancel's SIGTERM stops it for good
+    # The resumed run's TensorBoard file: it opens right before the stop handlers are installed.
+    wait_for(lambda: len(glob.glob(os.path.join(root, "*", "*", "events.out.tfevents.*"))) == 2, task)
+    time.sleep(0.5)
+    task.send_signal(signal.SIGTERM)
+    assert task.wait(timeout=120) == 143
+    assert "stopped: saved" in open(log).read() and (tmp_path / "scontrol.calls").read_text() == "requeue 7_0\n"
+
+    finished = subprocess.run(["bash", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert finished.returncode == 0, finished.stdout + finished.stderr
+    assert "--resume" in finished.stdout
     (result,) = results(root).values()
-    assert result["gradient_updates"] == 2 * 200  # 2 epochs of 12,800 / 64 batches, counted once across the stop
-    finished = subprocess.run(["bash", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
-    assert finished.returncode == 0 and "done, skipped" in finished.stdout  # a requeue after the end does nothing
+    assert result["gradient_updates"] == 2 * 400  # 2 epochs of 25,600 / 64 batches, counted once across the stops
+    again = subprocess.run(["bash", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0 and "done, skipped" in again.stdout  # a requeue after the end does nothing
 
 
 # -- the GPU check -------------------------------------------------------------------------------------

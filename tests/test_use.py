@@ -135,6 +135,18 @@ def test_file_formats_round_trip(tmp_path, problem, ext):
     assert batch["locs"].min() >= 0 and batch["locs"].max() <= 1
 
 
+def test_tsplib_writer_keeps_numbers_and_refuses_to_round_float_costs(tmp_path):
+    (inst,) = random_instances("cvrp", 1, 5, scale=1000.0)
+    inst = inst._replace(capacity=1234567.0, demand=np.array([0.0, 2.5, 1.0, 3.0, 4.0]), distance="EUC_2D")
+    write_tsplib(str(tmp_path / "x.vrp"), inst)
+    (back,) = read_instances(str(tmp_path / "x.vrp"))
+    assert back.capacity == 1234567.0 and np.array_equal(back.demand, inst.demand)
+    with pytest.raises(ValueError, match="has no TSPLIB form"):
+        write_tsplib(str(tmp_path / "y.tsp"), random_instances("tsp", 1, 5)[0])  # unit-square floats
+    (tmp_path / "bom.tsp").write_bytes(b"\xef\xbb\xbf" + (tmp_path / "x.vrp").read_bytes())
+    assert read_instances(str(tmp_path / "bom.tsp"))[0].capacity == 1234567.0  # a byte-order mark is fine
+
+
 def test_kool_pickles_are_read_as_kool_writes_them(tmp_path):
     """Kool's generate_data.py: TSP a list of lists of [x, y]; CVRP list(zip(depot, loc, demand, capacity))."""
     rng = np.random.default_rng(0)
@@ -248,6 +260,10 @@ BAD_FILES = [
     ("nodepot.vrp", "NAME : x\nTYPE : CVRP\nDIMENSION : 2\nEDGE_WEIGHT_TYPE : EUC_2D\nCAPACITY : 10\nNODE_COORD_SECTION\n"
      "1 0 0\n2 1 1\nDEMAND_SECTION\n1 0\n2 4\nEOF\n", r"DEPOT_SECTION lists \[\]"),
     ("junk.tsp", "hello world\n", r"junk.tsp:1: expected a KEY : VALUE line"),
+    ("nanid.tsp", "NAME : x\nTYPE : TSP\nDIMENSION : 2\nEDGE_WEIGHT_TYPE : EUC_2D\nNODE_COORD_SECTION\nnan 0 0\n2 1 1\nEOF\n",
+     r"nanid.tsp:6: expected an integer node id first"),
+    ("bigid.vrp", "NAME : x\nTYPE : CVRP\nDIMENSION : 2\nEDGE_WEIGHT_TYPE : EUC_2D\nCAPACITY : 10\nNODE_COORD_SECTION\n"
+     "1 0 0\n2 1 1\nDEMAND_SECTION\n1 0\n2 4\nDEPOT_SECTION\ninf\n-1\nEOF\n", r"bigid.vrp:13: expected an integer node id"),
 ]  # fmt: skip
 
 
@@ -272,6 +288,16 @@ def test_bad_pickles_and_arrays(tmp_path):
     np.savez(tmp_path / "nan.npz", locs=np.array([[[0.1, np.nan], [0.2, 0.3]]]))
     with pytest.raises(InstanceError, match="nan.npz, instance 0: node 0 has a non-finite coordinate"):
         read_instances(str(tmp_path / "nan.npz"))
+    with open(tmp_path / "huge.pkl", "wb") as f:
+        pickle.dump([[[10**400, 0], [0, 1]]], f)
+    with pytest.raises(InstanceError, match="huge.pkl, instance 0: expected a list of"):
+        read_instances(str(tmp_path / "huge.pkl"))
+    bad_npz = {"locs": np.zeros(5)}, {"locs": np.zeros((3, 4, 2)), "demand": np.ones((3, 4)), "capacity": 9.0,
+                                     "depot": np.zeros((2, 3))}  # fmt: skip
+    for i, arrays in enumerate(bad_npz):
+        np.savez(tmp_path / f"bad{i}.npz", **arrays)
+        with pytest.raises(InstanceError, match=["'locs' must be", r"'depot' must have shape \(3, 2\)"][i]):
+            read_instances(str(tmp_path / f"bad{i}.npz"))
     with pytest.raises(InstanceError, match="unknown extension '.csv'"):
         (tmp_path / "x.csv").write_text("1,2")
         read_instances(str(tmp_path / "x.csv"))
@@ -342,10 +368,14 @@ def test_evaluate_on_another_size_and_on_tsplib_files(tmp_path, monkeypatch, cap
     policy = load_policy(ckpt)
     data = common.kool_dataset(make_env("tsp20"), "test", 16)
     assert rows[0]["mean_cost"] == pytest.approx(common.evaluate(policy, data).double().mean().item(), abs=1e-5)
-    files = [os.path.join(DATA, "tsplib", f) for f in ("eil51.tsp", "st70.tsp")]
+    mine = str(tmp_path / "mine.tsp")  # a user's instance: no published optimum
+    write_tsplib(mine, random_instances("tsp", 1, 30, scale=1000.0)[0]._replace(name="mine", distance="EUC_2D"))
+    files = [os.path.join(DATA, "tsplib", f) for f in ("eil51.tsp", "st70.tsp")] + [mine]
     monkeypatch.setattr(sys, "argv", ["evaluate", ckpt, "--files", *files, "--modes", "greedy", "--json"])
     evaluate_module.main()
     *per_instance, summary = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert per_instance[-1]["optimum"] is None and (summary["instances"], summary["with_optimum"]) == (3, 2)
+    per_instance = per_instance[:2]
     for row in per_instance:
         assert row["optimum"] == OPTIMA["tsplib"][row["name"]]
         assert row["gaps_percent"]["greedy"] == pytest.approx(100 * (row["costs"]["greedy"] / row["optimum"] - 1))
@@ -358,11 +388,14 @@ def test_tools_refuse_bad_input_in_one_line(tmp_path, monkeypatch, capsys):
     ckpt = save_checkpoint(tmp_path / "best.pt", "tsp10")
     not_json = tmp_path / "ref.json"
     not_json.write_text("{ not json")
+    ref_tsp10 = tmp_path / "ref10.json"
+    ref_tsp10.write_text(json.dumps({"env": "tsp10", "costs": [3.0] * 20}))
     cases = [
         (evaluate_module, [ckpt, "--test-size", "20000"], "--test-size 20000 is invalid: expected 1..10000"),
         (evaluate_module, [str(not_json), "--test-size", "5"], "ref.json is not a checkpoint of the five scripts"),
         (evaluate_module, [ckpt, "--test-size", "5", "--reference", str(not_json)], "--reference .*ref.json: cannot read it"),
         (evaluate_module, [ckpt, "--env", "cvrp20"], "--env cvrp20 is not a TSP env"),
+        (evaluate_module, [ckpt, "--env", "tsp12", "--reference", str(ref_tsp10)], "holds references for tsp10, not"),
         (evaluate_module, [ckpt, "--test-size", "abc"], "invalid int value: 'abc'"),
         (solve_module, [ckpt, os.path.join(DATA, "cvrplib", "A-n32-k5.vrp")], "TSP policy .* the files hold CVRP"),
         (solve_module, [ckpt, str(tmp_path / "missing.tsp")], "missing.tsp: no such file"),
