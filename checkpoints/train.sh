@@ -5,6 +5,8 @@
 # gets a wall-clock budget in minutes; at the budget SIGTERM stops it with last.pt saved, and a
 # `--resume --epochs <epochs done>` reloads best.pt, tests it and writes result.json.
 #   bash checkpoints/train.sh tsp20 45      # two runs side by side, one thread each
+# The shipped tsp20/cvrp20: 45 minutes. tsp50/cvrp50: 72 minutes, then extended by 24 more in the same
+# way: timeout -s TERM 24m python pomo.py --resume <run> --epochs 1000, and the same final resume.
 set -euo pipefail
 env=$1 minutes=$2
 root=runs/ckpt/$env
