@@ -18,7 +18,7 @@ def rows(path):
 
 
 def cell(row):
-    return f"{row['mean_cost']:.3f} ({row['gap_percent']:.2f}%)"
+    return "–" if row is None else f"{row['mean_cost']:.3f} ({row['gap_percent']:.2f}%)"
 
 
 print("| checkpoint | trained | greedy | x8 aug | multistart (N) | x8 aug x N | reference (first 1000) |")
@@ -38,7 +38,7 @@ for env in ("tsp20", "tsp50", "cvrp20", "cvrp50"):
         f"{result['algorithm'].upper()}, {result['wall_time_s'] / 60:.0f} min: {result['gradient_updates']:,} updates, "
         f"{result['instances'] / 1000:.0f}K instances; best at epoch {best['epoch']} ({best['gradient_updates']:,} updates)"
     )
-    modes = " | ".join(cell(test[m]) for m in ("greedy", "aug", "multistart", "aug_multistart"))
+    modes = " | ".join(cell(test.get(m)) for m in ("greedy", "aug", "multistart", "aug_multistart"))
     print(f"| `checkpoints/{env}/best.pt` | {trained} | {modes} | {ref_mean:.4f} {reference['solver']} |")
 print()
 print("| checkpoint | tested on | greedy | x8 aug | gap against |")
@@ -49,3 +49,17 @@ for env, target in NEXT.items():
         test = rows(path)
         against = test["greedy"]["gap_against"]
         print(f"| {env} | {target} (first 1000) | {cell(test['greedy'])} | {cell(test['aug'])} | {against} |")
+for env, group in (("tsp50", "tsplib"), ("cvrp50", "cvrplib")):
+    path = os.path.join(HERE, env, f"{group}.jsonl")
+    if not os.path.exists(path):
+        continue
+    with open(path) as f:
+        *instances, summary = map(json.loads, f)
+    modes = list(summary["mean_gap_percent"])
+    print(f"\n`checkpoints/{env}/best.pt` on {group.upper()} (`data/{group}/`), cost (gap to the published optimum):\n")
+    print("| instance | nodes | optimum | " + " | ".join(modes) + " |")
+    print("|---|---|---|" + "---|" * len(modes))
+    for row in instances:
+        cells = " | ".join(f"{row['costs'][m]:.0f} ({row['gaps_percent'][m]:.1f}%)" for m in modes)
+        print(f"| {row['name']} | {row['nodes']} | {row['optimum']:g} | {cells} |")
+    print("| mean gap | | | " + " | ".join(f"{summary['mean_gap_percent'][m]:.2f}%" for m in modes) + " |")
