@@ -30,7 +30,7 @@ import time
 import torch
 
 from benchmarks.instances import read_instances
-from benchmarks.solve import MODES, best_solutions, solve_instances, trajectories_per_instance
+from benchmarks.solve import MODES, best_solutions, check_options, solve_instances, trajectories_per_instance
 from common import (
     ArgumentParser,
     AttentionModel,
@@ -89,13 +89,7 @@ def evaluate_files(parser, policy, opts) -> None:
         optima = read_optima(opts.optima or default) if opts.optima or os.path.exists(default) else {}
     except (OSError, ValueError) as error:  # json.JSONDecodeError and InstanceError are ValueErrors
         parser.error(str(error))
-    if {inst.problem for inst in instances} != {policy.env.problem}:
-        parser.error(f"the checkpoint is a {policy.env.problem.upper()} policy, the files hold other instances")
-    smallest = min(len(inst.coords) - (inst.problem == "cvrp") for inst in instances)
-    if not 0 <= opts.num_starts <= smallest:
-        parser.error(
-            f"--num-starts {opts.num_starts} is invalid for these files: expected 0 (every node) or 1..{smallest}"
-        )
+    check_options(parser, policy, instances, opts)  # the same checks as solve's
     costs = {}
     for mode in opts.modes:
         start = time.perf_counter()
@@ -192,13 +186,13 @@ def main():
     for mode in opts.modes:
         per_instance = trajectories_per_instance(mode, env.num_loc, num_starts, opts.num_samples)
         batch_size = max(1, 4 * opts.batch_size // per_instance)
-        start, costs, done = time.perf_counter(), [], 0
+        start, costs, done, total = time.perf_counter(), [], 0, 0.0
         progress = Progress(mode, opts.test_size, file=sys.stderr)
         for begin in range(0, opts.test_size, batch_size):
             batch = instances_to(index_instances(data, slice(begin, begin + batch_size)), opts.device)
             costs.append(best_costs(policy, batch, mode, num_starts, opts.num_samples).cpu())
-            done += len(costs[-1])
-            progress.update(done, torch.cat(costs).double().mean().item(), unit="instance")
+            done, total = done + len(costs[-1]), total + costs[-1].double().sum().item()
+            progress.update(done, total / done, unit="instance")  # the running mean, not a re-concatenation
         seconds = time.perf_counter() - start
         mean_cost = torch.cat(costs).double().mean().item()
         gap, against = gap_percent(mean_cost, env.name, opts.test_size, reference)
