@@ -26,7 +26,7 @@ import time
 
 import torch
 
-from benchmarks.throughput import UPDATES_PER_BATCH, time_eval_and_encoder, time_script
+from benchmarks.throughput import UPDATES_PER_BATCH, time_eval_and_encoder, time_script, training_rates
 from common import ArgumentParser
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -40,10 +40,7 @@ def throughput_case(algo, env_name, opts, compile_encoder: bool) -> dict:
         "algo": algo,
         "env": env_name,
         "compile": compile_encoder,
-        "ms_per_batch": round(batch_ms, 1),
-        "train_instances_per_s": round(1000 * opts.batch_size / batch_ms, 1),
-        "gradient_updates_per_s": round(1000 * UPDATES_PER_BATCH[algo] / batch_ms, 2),
-        "peak_memory_mb": round(peak_mb),
+        **training_rates(algo, batch_ms, peak_mb, opts.batch_size),
     }
 
 

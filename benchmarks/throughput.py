@@ -84,6 +84,16 @@ def time_script(algo, env_name, opts, run_dir):
     return median_after_warmup(batch_ms, opts.warmup), peak_mb
 
 
+def training_rates(algo, batch_ms, peak_mb, batch_size) -> dict:
+    """ms per batch -> the rates each throughput row reports."""
+    return {
+        "ms_per_batch": round(batch_ms, 1),
+        "train_instances_per_s": round(1000 * batch_size / batch_ms, 1),
+        "gradient_updates_per_s": round(1000 * UPDATES_PER_BATCH[algo] / batch_ms, 2),
+        "peak_memory_mb": round(peak_mb),
+    }
+
+
 def time_eval_and_encoder(env_name, opts, device):
     """(greedy evaluation instances/s, median encoder forward+backward ms at the training batch)."""
     env = make_env(env_name)
@@ -141,11 +151,8 @@ def main():
             row = {
                 "algo": algo,
                 "env": env_name,
-                "ms_per_batch": round(batch_ms, 1),
-                "train_instances_per_s": round(1000 * opts.batch_size / batch_ms, 1),
-                "gradient_updates_per_s": round(1000 * UPDATES_PER_BATCH[algo] / batch_ms, 2),
+                **training_rates(algo, batch_ms, peak_mb, opts.batch_size),
                 "greedy_eval_instances_per_s": round(eval_rate, 1),
-                "peak_memory_mb": round(peak_mb),
                 **machine,
             }
             if algo == "reinforce":
