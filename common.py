@@ -339,7 +339,7 @@ class Normalization(nn.Module):
 
 def fused_attention_is_slow(x: torch.Tensor) -> bool:
     """bfloat16 on a CPU: SDPA's backward there is several times slower than two matmuls and a softmax
-    at our shapes (head dim 16; README: performance)."""
+    at our shapes (head dim 16; docs/performance.md)."""
     return x.device.type == "cpu" and x.dtype == torch.bfloat16
 
 
@@ -443,7 +443,7 @@ def glimpse_attention(query, cache: "Cache", attn_mask, fused: bool) -> torch.Te
     (B, 1, M, n): 0 or -inf) -> (B, H, M, D/H); the cached keys are pre-scaled. Speed: the step loop
     (a few queries per head) runs two matmuls against the pre-transposed keys, which beat the fused
     kernel there; scoring (fused, M*T queries) takes the fused kernel, which does not store the
-    (B, H, M*T, n) attention weights for the backward pass (README: performance)."""
+    (B, H, M*T, n) attention weights for the backward pass (docs/performance.md)."""
     if fused:
         key = cache.glimpse_key.transpose(2, 3)  # (B, H, n, D/H)
         if not fused_attention_is_slow(query):
@@ -828,6 +828,13 @@ def resolve_device(device: str, dtype: str):
     return device, amp[dtype]
 
 
+def bf16_matrix_units() -> bool:
+    """Whether this CPU multiplies bfloat16 in hardware (AMX tiles or AVX512-BF16), as torch tells."""
+    return any(
+        getattr(torch.cpu, name, lambda: False)() for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
+    )
+
+
 def check_writable_dir(path: str) -> None:
     """Create `path` if needed and prove it takes a file; ValueError naming it otherwise."""
     try:
@@ -902,6 +909,9 @@ def parse_args(Args, script_file: str, keep: tuple = ()):
     except ValueError as error:
         fail(str(error))
     rank, world, device = init_distributed(device)
+    if device.type == "cpu" and args.dtype == "auto" and rank == 0 and bf16_matrix_units():
+        # Not a silent switch: bf16 is another function than fp32 (docs/performance.md), so auto stays fp32.
+        print("--dtype auto is float32 on the CPU; this one has bf16 matrix units: --dtype bf16 may be faster here")
     args.eval_batch_size = args.eval_batch_size or (1024 if device.type == "cuda" else 128)
     if not 0 <= args.seed < 2**32:  # numpy's seed range
         fail(f"--seed {args.seed} is invalid: expected an integer in 0..{2**32 - 1}")
@@ -940,6 +950,33 @@ def parse_args(Args, script_file: str, keep: tuple = ()):
         dist.broadcast_object_list(shared, src=0)
         path = shared[0]
     return args, Run(script, path, env, device, amp_dtype, resumed, rank, world)
+
+
+def flag_text(name: str, value) -> str:
+    """The command-line spelling of one Args field: --name value, --name / --no-name for a bool."""
+    flag = name.replace("_", "-")
+    if isinstance(value, bool):
+        return f"--{flag}" if value else f"--no-{flag}"
+    return f"--{flag} {value}"
+
+
+def apply_rl4co(args, run: "Run", **implied) -> None:
+    """--rl4co: set the flags it implies and print them, except those named on the command line, so
+    that `--rl4co --no-rl4co-clip-scaled-gradients` is RL4CO's set-up without that one part. A resumed
+    --rl4co run keeps its saved values (they already carry the choice made at its start)."""
+    if not args.rl4co:
+        return
+    if run.resumed is not None and not run.resumed["args"].get("rl4co"):
+        fail(f"--rl4co cannot be added on --resume {run.path}: the run started without it (its model and data differ)")
+    if run.resumed is None:
+        # tyro takes --max-grad-norm, --max_grad_norm and --max-grad-norm=2 alike
+        given = {arg.split("=")[0].replace("_", "-") for arg in sys.argv[1:] if arg.startswith("--")}
+        for name, value in implied.items():
+            flag = name.replace("_", "-")
+            if f"--{flag}" not in given and f"--no-{flag}" not in given:
+                setattr(args, name, value)
+    if run.rank == 0:
+        print("--rl4co: " + " ".join(flag_text(name, getattr(args, name)) for name in implied))
 
 
 def set_lr_and_weight_decay(optimizer, args, epoch: int) -> None:

@@ -18,7 +18,7 @@ composition: the ratio compares each trajectory with the policy that sampled it 
 log-likelihood agrees to float32 rounding) and is exactly 1 at the minibatch's first update.
 Advantages are still taken over the whole batch.
 `--rl4co` samples the whole batch in one pass, as the paper's RL4CO code did; its old policy is
-then one no update sees (README: RL4CO behaviour). No critic, no frozen policy.
+then one no update sees (docs/rl4co.md). No critic, no frozen policy.
 
 Usage:
     python grpo.py --env tsp100 --seed 42
@@ -40,7 +40,7 @@ import torch
 from common import evaluate, generate, index_instances, kool_dataset, mean_over_decisions, merge_minibatches, tour_cost
 from common import backward_and_clip, build_policy, check_args, fail, finish_run, install_stop_handlers, load_best
 from common import lock_run_folder, minibatch_count, open_writer, parse_args, restore, save_best, save_last, stop_run
-from common import Progress, log_step_size, set_lr_and_weight_decay, shard
+from common import Progress, apply_rl4co, log_step_size, set_lr_and_weight_decay, shard
 from common import stop_requested, update_is_finite, weights_snapshot
 
 
@@ -54,11 +54,11 @@ class Args:
     """seed of python, numpy, torch and the training-instance generator"""
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True` (CleanRL's flag). It does not make CUDA runs
-    repeatable: the AM has no convolutions, and its GPU backward has atomic adds (README: determinism)"""
+    repeatable: the AM has no convolutions, and its GPU backward has atomic adds (docs/reliability.md)"""
     device: str = "auto"
     """auto (cuda if available, else cpu), cpu, cuda or cuda:<index>"""
     dtype: Literal["auto", "fp32", "fp16", "bf16"] = "auto"
-    """autocast precision: auto = fp16 on CUDA (with a GradScaler), fp32 on the CPU; bf16 on either (README: bf16)"""
+    """autocast precision: auto = fp16 on CUDA (with a GradScaler), fp32 on the CPU; or bf16 (docs/performance.md)"""
     epochs: int = 100
     """number of training epochs"""
     train_size: int = 100_000
@@ -97,7 +97,7 @@ class Args:
     max_consecutive_skips: int = 10
     """stop the run after this many updates in a row with a non-finite loss or gradient"""
     compile: bool = False
-    """torch.compile the encoder(s): meant for CUDA (slower on a small CPU, see the README)"""
+    """torch.compile the encoder(s): meant for CUDA (slower on a small CPU, see docs/performance.md)"""
     track: bool = False
     """if toggled, the run is also tracked with Weights & Biases (optional: pip install wandb)"""
     wandb_project_name: str = "baseline-free-nco"
@@ -105,7 +105,7 @@ class Args:
     wandb_entity: Optional[str] = None
     """the entity (team) of the wandb project"""
     rl4co: bool = False
-    """run the paper's RL4CO configuration where it differs from the textbook algorithm (README: RL4CO behaviour)"""
+    """run the paper's RL4CO configuration where it differs from the textbook algorithm (docs/rl4co.md)"""
 
     # Algorithm specific arguments
     group_size: int = 4
@@ -178,9 +178,8 @@ def temperature_at(epoch: int, anneal_epochs: float, temp_init: float, temp_fina
 if __name__ == "__main__":
     args, run = parse_args(Args, __file__)
     env, device, amp_dtype = run.env, run.device, run.amp_dtype
-    if args.rl4co:  # the paper's RL4CO runs (README: RL4CO behaviour)
-        args.rl4co_full_batch_rollout = args.rl4co_clip_scaled_gradients = True
-        print("--rl4co: --rl4co-full-batch-rollout --rl4co-clip-scaled-gradients")
+    # --rl4co: the paper's RL4CO runs (docs/rl4co.md); flags given explicitly win
+    apply_rl4co(args, run, rl4co_full_batch_rollout=True, rl4co_clip_scaled_gradients=True)
     # Algorithm specific checks
     if args.group_size < 2:
         fail(f"--group-size {args.group_size} is invalid: a group needs >= 2 trajectories for its std")
@@ -320,6 +319,8 @@ if __name__ == "__main__":
             writer.add_scalar("charts/SPS", loop.instances / loop.wall_time(), loop.instances)
             for key, values in stats.items():  # the mean over all minibatches of the batch
                 writer.add_scalar(f"losses/{key}", torch.stack(values).float().mean().item(), loop.instances)
+            for key in ("approx_kl", "clipfrac"):  # the batch's first update, before any step: the batch-norm effect
+                writer.add_scalar(f"losses/first_{key}", stats[key][0].float().item(), loop.instances)
             writer.add_scalar("losses/advantage_std", advantage.std().item(), loop.instances)
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)

@@ -9,7 +9,7 @@ the best of the G starts (val/cost, test_cost) and the single-start greedy cost 
 (val/cost_single, test_cost_single), comparable with the other four algorithms. `--rl4co` takes
 RL4CO's POMO defaults where the paper does not state its own (instance norm, no graph embedding in
 the decoder's query, validation and test on the 8 dihedral transforms) and keeps the paper's G = 4
-(RL4CO's default is all N; README: RL4CO behaviour).
+(RL4CO's default is all N; docs/rl4co.md).
 
 Usage:
     python pomo.py --env tsp100 --seed 42
@@ -30,7 +30,7 @@ import torch
 from common import Progress, evaluate, generate, kool_dataset, mean_over_decisions, tour_cost
 from common import backward_and_clip, build_policy, fail, finish_run, install_stop_handlers, load_best, lock_run_folder
 from common import open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
-from common import log_step_size, set_lr_and_weight_decay, shard, stop_requested, weights_snapshot
+from common import apply_rl4co, log_step_size, set_lr_and_weight_decay, shard, stop_requested, weights_snapshot
 
 
 @dataclass
@@ -43,11 +43,11 @@ class Args:
     """seed of python, numpy, torch and the training-instance generator"""
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True` (CleanRL's flag). It does not make CUDA runs
-    repeatable: the AM has no convolutions, and its GPU backward has atomic adds (README: determinism)"""
+    repeatable: the AM has no convolutions, and its GPU backward has atomic adds (docs/reliability.md)"""
     device: str = "auto"
     """auto (cuda if available, else cpu), cpu, cuda or cuda:<index>"""
     dtype: Literal["auto", "fp32", "fp16", "bf16"] = "auto"
-    """autocast precision: auto = fp16 on CUDA (with a GradScaler), fp32 on the CPU; bf16 on either (README: bf16)"""
+    """autocast precision: auto = fp16 on CUDA (with a GradScaler), fp32 on the CPU; or bf16 (docs/performance.md)"""
     epochs: int = 100
     """number of training epochs"""
     train_size: int = 100_000
@@ -86,7 +86,7 @@ class Args:
     max_consecutive_skips: int = 10
     """stop the run after this many updates in a row with a non-finite loss or gradient"""
     compile: bool = False
-    """torch.compile the encoder(s): meant for CUDA (slower on a small CPU, see the README)"""
+    """torch.compile the encoder(s): meant for CUDA (slower on a small CPU, see docs/performance.md)"""
     track: bool = False
     """if toggled, the run is also tracked with Weights & Biases (optional: pip install wandb)"""
     wandb_project_name: str = "baseline-free-nco"
@@ -94,7 +94,7 @@ class Args:
     wandb_entity: Optional[str] = None
     """the entity (team) of the wandb project"""
     rl4co: bool = False
-    """run the paper's RL4CO configuration where it differs from the textbook algorithm (README: RL4CO behaviour)"""
+    """run the paper's RL4CO configuration where it differs from the textbook algorithm (docs/rl4co.md)"""
 
     # Algorithm specific arguments
     num_starts: int = 4
@@ -128,9 +128,8 @@ def pomo_loss(cost: torch.Tensor, log_likelihood: torch.Tensor):
 if __name__ == "__main__":
     args, run = parse_args(Args, __file__, keep=("graph_context",))
     env, device, amp_dtype = run.env, run.device, run.amp_dtype
-    if args.rl4co:  # RL4CO's POMO (README: RL4CO behaviour); G stays the paper's 4, RL4CO's default is all N
-        args.normalization, args.graph_context, args.augment = "instance", False, True
-        print("--rl4co: --normalization instance --no-graph-context --augment")
+    # --rl4co: RL4CO's POMO (docs/rl4co.md); G stays the paper's 4, RL4CO's default is all N
+    apply_rl4co(args, run, normalization="instance", graph_context=False, augment=True)
     # Algorithm specific checks
     if not 2 <= args.num_starts <= env.num_loc:
         fail(

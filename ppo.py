@@ -15,7 +15,7 @@ forward pass of its own, then its old log-likelihoods (and old values) are score
 composition, under the batch-norm statistics that sampled it: the ratio is exactly 1 at each
 minibatch's first update.
 
-`--rl4co` runs RL4CO's PPO instead (README: RL4CO behaviour): the whole batch sampled in one pass,
+`--rl4co` runs RL4CO's PPO instead (docs/rl4co.md): the whole batch sampled in one pass,
 the minibatches reshuffled in every inner epoch, the advantage recomputed in every minibatch with
 the current critic, the critic's encoder a copy of the actor's, max_grad_norm 0.5, one training set
 reused every epoch, and under fp16 the clip on the loss-scaled gradients.
@@ -43,7 +43,7 @@ from common import Encoder, evaluate, generate, index_instances, kool_dataset, m
 from common import tour_cost
 from common import backward_and_clip, build_policy, check_args, finish_run, install_stop_handlers, load_best
 from common import lock_run_folder, minibatch_count, open_writer, parse_args, restore, save_best, save_last, stop_run
-from common import Progress, log_step_size, set_lr_and_weight_decay, shard
+from common import Progress, apply_rl4co, log_step_size, set_lr_and_weight_decay, shard
 from common import stop_requested, update_is_finite, weights_snapshot
 
 
@@ -57,11 +57,11 @@ class Args:
     """seed of python, numpy, torch and the training-instance generator"""
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True` (CleanRL's flag). It does not make CUDA runs
-    repeatable: the AM has no convolutions, and its GPU backward has atomic adds (README: determinism)"""
+    repeatable: the AM has no convolutions, and its GPU backward has atomic adds (docs/reliability.md)"""
     device: str = "auto"
     """auto (cuda if available, else cpu), cpu, cuda or cuda:<index>"""
     dtype: Literal["auto", "fp32", "fp16", "bf16"] = "auto"
-    """autocast precision: auto = fp16 on CUDA (with a GradScaler), fp32 on the CPU; bf16 on either (README: bf16)"""
+    """autocast precision: auto = fp16 on CUDA (with a GradScaler), fp32 on the CPU; or bf16 (docs/performance.md)"""
     epochs: int = 100
     """number of training epochs"""
     train_size: int = 100_000
@@ -100,7 +100,7 @@ class Args:
     max_consecutive_skips: int = 10
     """stop the run after this many updates in a row with a non-finite loss or gradient"""
     compile: bool = False
-    """torch.compile the encoder(s): meant for CUDA (slower on a small CPU, see the README)"""
+    """torch.compile the encoder(s): meant for CUDA (slower on a small CPU, see docs/performance.md)"""
     track: bool = False
     """if toggled, the run is also tracked with Weights & Biases (optional: pip install wandb)"""
     wandb_project_name: str = "baseline-free-nco"
@@ -108,7 +108,7 @@ class Args:
     wandb_entity: Optional[str] = None
     """the entity (team) of the wandb project"""
     rl4co: bool = False
-    """run the paper's RL4CO configuration where it differs from the textbook algorithm (README: RL4CO behaviour)"""
+    """run the paper's RL4CO configuration where it differs from the textbook algorithm (docs/rl4co.md)"""
 
     # Algorithm specific arguments
     update_epochs: int = 2
@@ -198,14 +198,17 @@ class Critic(nn.Module):
 if __name__ == "__main__":
     args, run = parse_args(Args, __file__, keep=("critic_hidden",))
     env, device, amp_dtype = run.env, run.device, run.amp_dtype
-    if args.rl4co:  # the paper's RL4CO runs (README: RL4CO behaviour); RL4CO's PPO clips at 0.5
-        args.reuse_train_set = args.rl4co_full_batch_rollout = args.rl4co_minibatch_advantage = True
-        args.rl4co_critic_from_actor = args.rl4co_clip_scaled_gradients = True
-        args.max_grad_norm = 0.5
-        print(
-            "--rl4co: --reuse-train-set --rl4co-full-batch-rollout --rl4co-minibatch-advantage "
-            "--rl4co-critic-from-actor --rl4co-clip-scaled-gradients --max-grad-norm 0.5"
-        )
+    # --rl4co: the paper's RL4CO runs (docs/rl4co.md); flags given explicitly win; RL4CO's PPO clips at 0.5
+    apply_rl4co(
+        args,
+        run,
+        reuse_train_set=True,
+        rl4co_full_batch_rollout=True,
+        rl4co_minibatch_advantage=True,
+        rl4co_critic_from_actor=True,
+        rl4co_clip_scaled_gradients=True,
+        max_grad_norm=0.5,
+    )
     # Algorithm specific checks
     check_args(args, ["update_epochs"], lambda v: v >= 1, "an integer >= 1")
     check_args(args, ["clip_coef", "critic_hidden"], lambda v: v > 0, "a number > 0")
@@ -366,6 +369,8 @@ if __name__ == "__main__":
             writer.add_scalar("charts/SPS", loop.instances / loop.wall_time(), loop.instances)
             for key, values in stats.items():  # the mean over all minibatches of the batch
                 writer.add_scalar(f"losses/{key}", torch.stack(values).float().mean().item(), loop.instances)
+            for key in ("approx_kl", "clipfrac"):  # the batch's first update, before any step: the batch-norm effect
+                writer.add_scalar(f"losses/first_{key}", stats[key][0].float().item(), loop.instances)
             writer.add_scalar("losses/advantage_std", advantage.std().item(), loop.instances)
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)

@@ -9,7 +9,7 @@ each epoch end the policy replaces the frozen copy if it is better on a baseline
 one-sided paired t-test (p < 0.05); the evaluation sets come from a generator of their own, so the
 training instances are those of the other four scripts for the same seed. One gradient update per
 batch. `--rl4co` leaves the policy in eval mode after epoch 0, as RL4CO's rollout baseline does
-(batch-norm statistics frozen; README: RL4CO behaviour).
+(batch-norm statistics frozen; docs/rl4co.md).
 
 Usage:
     python reinforce.py --env tsp100 --seed 42
@@ -33,7 +33,7 @@ from common import Progress, evaluate, generate, index_instances, init_state, in
 from common import mean_over_decisions, step_state, tour_cost
 from common import backward_and_clip, build_policy, check_args, fail, finish_run, install_stop_handlers, load_best
 from common import lock_run_folder, open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
-from common import global_mean, log_step_size, resume_seed, set_generator_state
+from common import apply_rl4co, global_mean, log_step_size, resume_seed, set_generator_state
 from common import set_lr_and_weight_decay, shard, stop_requested, weights_snapshot
 
 
@@ -47,11 +47,11 @@ class Args:
     """seed of python, numpy, torch and the training-instance generator"""
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True` (CleanRL's flag). It does not make CUDA runs
-    repeatable: the AM has no convolutions, and its GPU backward has atomic adds (README: determinism)"""
+    repeatable: the AM has no convolutions, and its GPU backward has atomic adds (docs/reliability.md)"""
     device: str = "auto"
     """auto (cuda if available, else cpu), cpu, cuda or cuda:<index>"""
     dtype: Literal["auto", "fp32", "fp16", "bf16"] = "auto"
-    """autocast precision: auto = fp16 on CUDA (with a GradScaler), fp32 on the CPU; bf16 on either (README: bf16)"""
+    """autocast precision: auto = fp16 on CUDA (with a GradScaler), fp32 on the CPU; or bf16 (docs/performance.md)"""
     epochs: int = 100
     """number of training epochs"""
     train_size: int = 100_000
@@ -90,7 +90,7 @@ class Args:
     max_consecutive_skips: int = 10
     """stop the run after this many updates in a row with a non-finite loss or gradient"""
     compile: bool = False
-    """torch.compile the encoder(s): meant for CUDA (slower on a small CPU, see the README)"""
+    """torch.compile the encoder(s): meant for CUDA (slower on a small CPU, see docs/performance.md)"""
     track: bool = False
     """if toggled, the run is also tracked with Weights & Biases (optional: pip install wandb)"""
     wandb_project_name: str = "baseline-free-nco"
@@ -98,7 +98,7 @@ class Args:
     wandb_entity: Optional[str] = None
     """the entity (team) of the wandb project"""
     rl4co: bool = False
-    """run the paper's RL4CO configuration where it differs from the textbook algorithm (README: RL4CO behaviour)"""
+    """run the paper's RL4CO configuration where it differs from the textbook algorithm (docs/rl4co.md)"""
 
     # Algorithm specific arguments
     bl_warmup_epochs: int = 1
@@ -277,9 +277,8 @@ class RolloutBaseline:
 if __name__ == "__main__":
     args, run = parse_args(Args, __file__)
     env, device, amp_dtype = run.env, run.device, run.amp_dtype
-    if args.rl4co:  # the paper's RL4CO runs (README: RL4CO behaviour)
-        args.rl4co_eval_mode = True
-        print("--rl4co: --rl4co-eval-mode")
+    # --rl4co: the paper's RL4CO runs (docs/rl4co.md); flags given explicitly win
+    apply_rl4co(args, run, rl4co_eval_mode=True)
     # Algorithm specific checks
     check_args(args, ["bl_eval_size"], lambda v: v >= 1, "an integer >= 1")
     if not 0 <= args.bl_ema_beta < 1 or not 0 < args.bl_alpha < 1 or args.bl_warmup_epochs < 0:

@@ -1,5 +1,5 @@
 """The GPU check: one command, at most about 8 minutes on one GPU, recording what has not yet been
-measured on a GPU, into one JSON file under results/gpu/ (the README's performance section quotes it).
+measured on a GPU, into one JSON file under results/gpu/ (docs/performance.md quotes it).
 
     python -m benchmarks.gpu_check                     # on a CUDA machine: results/gpu/<gpu>_<date>.json
     python -m benchmarks.gpu_check --smoke --device cpu --out /tmp/gpu_check.json   # the same steps, toy size

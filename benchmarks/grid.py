@@ -20,7 +20,7 @@ of 100 GRPO epochs). `--scale cpu` keeps the structure with tsp20/cvrp20 in plac
 Each run goes to `<root>/<env>__<algo>__s<seed>__e<epochs>/` (given to the script as --run-dir; the
 script makes its run folder inside). A run whose `result.json` exists is skipped; one that has a
 `last.pt` but no result (interrupted) is resumed with --resume; one whose folder a live process has
-locked is skipped as running. `--rl4co` passes --rl4co to every script (README: RL4CO behaviour) and
+locked is skipped as running. `--rl4co` passes --rl4co to every script (docs/rl4co.md) and
 keeps its runs in a root of their own, so the report of a root shows one configuration.
 
 Many devices. `--devices D1 D2 ...` starts one run per device (`--device Di`) and the next run from
@@ -236,7 +236,7 @@ def run_queue(root: str, runs: list, opts, slots: list) -> list:
 
 
 def slurm_script(opts, root: str, total: int) -> str:
-    """A Slurm job array with one task per selected run (README: Many GPUs)."""
+    """A Slurm job array with one task per selected run (docs/scale-out.md)."""
     grid = [sys.executable, "-m", "benchmarks.grid", "--root", os.path.abspath(root), "--scale", opts.scale]
     grid += (["--only", *opts.only] if opts.only else []) + (["--rl4co"] if opts.rl4co else [])
     grid += [f"--flags={shlex.join(opts.flags)}"] if opts.flags else []

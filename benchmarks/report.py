@@ -87,8 +87,8 @@ POMO_FOOTNOTE = (
     "methods) is most likely RL4CO's logged `test/reward`, which for POMO is the *mean* over its G multi-start "
     "greedy trajectories (and over 8 augmentations at RL4CO's default `num_augment=8`), not their best: its "
     "TSP-50 value, 5.90, is worse than a single-trajectory AM's 5.80 (Kool et al.), which a best-of-4 hardly is. "
-    "The source does not settle it: it depends on the metrics the paper's RL4CO config logged (README: RL4CO "
-    "behaviour)."
+    "The source does not settle it: it depends on the metrics the paper's RL4CO config logged "
+    "(docs/rl4co.md)."
 )
 
 
@@ -98,7 +98,7 @@ def configuration(runs):
     if flagged == 0:
         return f"Configuration: the textbook defaults (all {len(runs)} runs without --rl4co)."
     if flagged == len(runs):
-        return f"Configuration: the paper's RL4CO setup (all {len(runs)} runs with --rl4co; README: RL4CO behaviour)."
+        return f"Configuration: the paper's RL4CO setup (all {len(runs)} runs with --rl4co; docs/rl4co.md)."
     return (
         f"Configuration: MIXED, {flagged} of {len(runs)} runs with --rl4co: the tables mix two setups; "
         "keep each in a root of its own (benchmarks/grid.py --rl4co does)."

@@ -5,11 +5,13 @@ RL4CO is not a dependency of this project. In a separate environment:
     python -m venv /tmp/rl4co_env --system-site-packages     # sees the torch==2.13.0 installed here
     /tmp/rl4co_env/bin/pip install rl4co -c <(echo torch==2.13.0)
     /tmp/rl4co_env/bin/python -m benchmarks.vs_rl4co --envs tsp50 cvrp50
+    /tmp/rl4co_env/bin/python -m benchmarks.vs_rl4co --envs tsp50 --dtypes fp32 bf16   # each precision side by side
 
 Equal work: the same AM (6 layers, 8 heads, dim 128, feed-forward 512, batch norm, graph context),
-batch 256, fp32, the same trajectories per batch and gradient updates per batch: REINFORCE with a
+batch 256, the same precision (`--dtypes`: fp32 = RL4CO's "32-true", bf16 = our `--dtype bf16`
+beside RL4CO's "bf16-mixed"), the same trajectories per batch and gradient updates per batch: REINFORCE with a
 greedy rollout baseline (1 update), POMO with 4 starts (1 update), PPO with K = 2 and minibatches of
-0.25 (8 updates). For each case the two implementations alternate for `--rounds` rounds of
+0.25 (8 updates). For each case the two implementations (and the precisions) alternate for `--rounds` rounds of
 `--batches` training batches; the first `--warmup` batches of every run are dropped and the median
 batch time over all rounds is reported.
 - Ours: the real script run in this process (`runpy`), its per-batch time from `charts/batch_time_ms`.
@@ -48,8 +50,8 @@ from common import ArgumentParser, AttentionModel, evaluate, generate, make_env
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def ours(algo, env_name, opts):
-    """Per-batch seconds of our `algo.py`, after warm-up."""
+def ours(algo, env_name, opts, dtype="fp32"):
+    """Per-batch seconds of our `algo.py` in `dtype` (fp32 or bf16 autocast), after warm-up."""
     flags = [
         "--env",
         env_name,
@@ -65,6 +67,8 @@ def ours(algo, env_name, opts):
         str(opts.batch_size * opts.batches),
         "--device",
         "cpu",
+        "--dtype",
+        dtype,
     ]
     if algo == "reinforce":
         flags += ["--bl-warmup-epochs", "0", "--bl-eval-size", "256"]
@@ -139,8 +143,9 @@ def rl4co_model(algo, env_name, opts):
     return model, rl4co_env
 
 
-def theirs(algo, env_name, opts):
-    """Per-batch seconds of RL4CO's training step (+ its rollout-baseline pass per batch), after warm-up."""
+def theirs(algo, env_name, opts, dtype="fp32"):
+    """Per-batch seconds of RL4CO's training step (+ its rollout-baseline pass per batch), after warm-up,
+    in Lightning's "32-true" (fp32) or "bf16-mixed" (bf16 autocast, no loss scaling) precision."""
     import lightning as L
 
     class BatchTimer(L.Callback):
@@ -166,7 +171,7 @@ def theirs(algo, env_name, opts):
         num_sanity_val_steps=0,
         limit_val_batches=0,
         callbacks=[timer],
-        precision="32-true",
+        precision={"fp32": "32-true", "bf16": "bf16-mixed"}[dtype],
         gradient_clip_val=None if algo == "ppo" else 1.0,
     )
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
@@ -177,6 +182,8 @@ def theirs(algo, env_name, opts):
         # training on it (wrap_dataset) and reads the baseline from there: time that pass per batch.
         dataset = rl4co_env.dataset(opts.batch_size * opts.batches, "train")
         start = time.perf_counter()
+        # In fp32 also under "bf16-mixed": Lightning's autocast wraps the step methods, not the epoch hooks
+        # from which RL4CO calls wrap_dataset.
         model.baseline.baseline.wrap_dataset(dataset, rl4co_env, batch_size=opts.batch_size, device="cpu")
         per_batch = (time.perf_counter() - start) / opts.batches
         times = [t + per_batch for t in times]
@@ -219,9 +226,10 @@ def rl4co_policy_like(policy: AttentionModel, rl4co_env):
     return theirs.eval()
 
 
-def greedy_rates(env_name, opts, eval_batch_size):
+def greedy_rates(env_name, opts, eval_batch_size, dtype="fp32"):
     """Greedy evaluation instances/s (ours, RL4CO's) and the share of equal tour costs: the same
-    instances, the same weights, the same batch size; the two alternate for max(rounds, 3) passes
+    instances, the same weights, the same batch size, the same precision (bf16: both under bf16
+    autocast, ours through `evaluate(amp_dtype=...)`); the two alternate for max(rounds, 3) passes
     over `--eval-size` instances and the median rates are returned."""
     env = make_env(env_name)
     torch.manual_seed(0)
@@ -235,19 +243,22 @@ def greedy_rates(env_name, opts, eval_batch_size):
     data = as_our_instances(batches)  # the same instances
     num_instances = data["locs"].shape[0]
 
+    amp_dtype = torch.bfloat16 if dtype == "bf16" else None
+    their_autocast = lambda: torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp_dtype is not None)  # noqa: E731
+
     def theirs_pass():
-        with torch.inference_mode():
+        with torch.inference_mode(), their_autocast():
             return torch.cat(
                 [-their_policy(td.clone(), rl4co_env, phase="test", decode_type="greedy")["reward"] for td in batches]
             )
 
-    evaluate(policy, {k: v[:eval_batch_size] for k, v in data.items()}, eval_batch_size)  # warm-up
-    with torch.inference_mode():
+    evaluate(policy, {k: v[:eval_batch_size] for k, v in data.items()}, eval_batch_size, amp_dtype=amp_dtype)  # warm-up
+    with torch.inference_mode(), their_autocast():
         their_policy(batches[0].clone(), rl4co_env, phase="test", decode_type="greedy")  # warm-up
     ours_rates, theirs_rates = [], []
     for _ in range(max(opts.rounds, 3)):
         start = time.perf_counter()
-        our_costs = evaluate(policy, data, eval_batch_size)
+        our_costs = evaluate(policy, data, eval_batch_size, amp_dtype=amp_dtype)
         ours_rates.append(num_instances / (time.perf_counter() - start))
         start = time.perf_counter()
         their_costs = theirs_pass()
@@ -269,11 +280,43 @@ def encoder_seconds(env_name, opts):
     return statistics.median(times[opts.warmup :])
 
 
+def encoder_floor(env_name, opts, batch_size, dtype="fp32"):
+    """Median seconds of one encoder forward + backward at `batch_size`, ours and RL4CO's, alternating
+    (same weights, same instances). A PPO update runs two of them (actor and critic) whatever the
+    implementation, so 2 x updates x this bounds how fast either PPO batch can be."""
+    env = make_env(env_name)
+    torch.manual_seed(0)
+    policy = AttentionModel(env).train()
+    rl4co_env = rl4co_env_for(env_name)
+    their_policy = rl4co_policy_like(policy, rl4co_env).train()
+    td = rl4co_env.reset(rl4co_env.generator(batch_size=[batch_size]))
+    instance = as_our_instances([td])
+    autocast = lambda: torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bf16")  # noqa: E731
+    ours_s, theirs_s = [], []
+    for repeat in range(opts.warmup + 5):
+        start = time.perf_counter()
+        with autocast():
+            nodes = policy.encoder(instance)  # the bare encoder, as theirs (no decoder projections)
+        nodes.float().square().mean().backward()
+        middle = time.perf_counter()
+        with autocast():
+            h, _ = their_policy.encoder(td.clone())
+        h.float().square().mean().backward()
+        end = time.perf_counter()
+        if repeat >= opts.warmup:
+            ours_s.append(middle - start)
+            theirs_s.append(end - middle)
+    return statistics.median(ours_s), statistics.median(theirs_s)
+
+
 def main():
     parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", nargs="+", default=["tsp50", "cvrp50"])
     parser.add_argument(
         "--algos", nargs="*", default=["reinforce", "pomo", "ppo"], choices=["reinforce", "pomo", "ppo"]
+    )
+    parser.add_argument(
+        "--dtypes", nargs="+", default=["fp32"], choices=["fp32", "bf16"], help="precisions, alternating within a round"
     )
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--batches", type=int, default=5)
@@ -290,59 +333,76 @@ def main():
     opts = parser.parse_args()
     machine = {"torch": torch.__version__, "threads": torch.get_num_threads(), "batch_size": opts.batch_size}
     for env_name in opts.envs:
-        results = {}
+        results = {}  # (algo, dtype) -> our median s/batch
         for algo in [*opts.algos, "grpo"] if opts.algos else []:
-            our_times, their_times = [], []
-            for _ in range(opts.rounds):  # alternate, so both see the same machine load
-                our_times += ours(algo, env_name, opts)
-                if algo != "grpo":
-                    their_times += theirs(algo, env_name, opts)
-            results[algo] = statistics.median(our_times)
-            row = {
-                "env": env_name,
-                "algo": algo,
-                "ours_s_per_batch": round(results[algo], 3),
-                **machine,
-                "load_avg_1min": round(os.getloadavg()[0], 2),
-            }
-            if their_times:
-                theirs_s = statistics.median(their_times)
-                row.update(
-                    rl4co_s_per_batch=round(theirs_s, 3), speedup_ours_over_rl4co=round(theirs_s / results[algo], 2)
-                )
-            if algo == "grpo" and "reinforce" in results:
-                row["grpo_over_our_reinforce"] = round(results["grpo"] / results["reinforce"], 2)
-            print(json.dumps(row), flush=True)
-        if "reinforce" in results:
+            our_times = {dtype: [] for dtype in opts.dtypes}
+            their_times = {dtype: [] for dtype in opts.dtypes}
+            for _ in range(opts.rounds):  # alternate, so both (and every precision) see the same machine load
+                for dtype in opts.dtypes:
+                    our_times[dtype] += ours(algo, env_name, opts, dtype)
+                    if algo != "grpo":
+                        their_times[dtype] += theirs(algo, env_name, opts, dtype)
+            for dtype in opts.dtypes:
+                ours_s = results[algo, dtype] = statistics.median(our_times[dtype])
+                row = {
+                    "env": env_name,
+                    "algo": algo,
+                    "dtype": dtype,
+                    "ours_s_per_batch": round(ours_s, 3),
+                    **machine,
+                    "load_avg_1min": round(os.getloadavg()[0], 2),
+                }
+                if their_times[dtype]:
+                    theirs_s = statistics.median(their_times[dtype])
+                    row.update(
+                        rl4co_s_per_batch=round(theirs_s, 3), speedup_ours_over_rl4co=round(theirs_s / ours_s, 2)
+                    )
+                if algo == "ppo" and their_times[dtype]:
+                    # Where the time goes: both PPOs run 2 encoders (actor, critic) forward and backward per
+                    # update; that floor is common to both, and the speed-up cannot exceed RL4CO's batch over it.
+                    minibatch = int(opts.batch_size * 0.25)
+                    ours_enc, theirs_enc = encoder_floor(env_name, opts, minibatch, dtype)
+                    floor = 2 * 8 * ours_enc
+                    row.update(
+                        encoder_fwd_bwd_s_at_minibatch={"ours": round(ours_enc, 3), "rl4co": round(theirs_enc, 3)},
+                        ours_share_in_update_encoders=round(floor / ours_s, 3),
+                        max_speedup_with_only_the_update_encoders_left=round(theirs_s / floor, 2),
+                    )
+                if algo == "grpo" and ("reinforce", dtype) in results:
+                    row["grpo_over_our_reinforce"] = round(ours_s / results["reinforce", dtype], 2)
+                print(json.dumps(row), flush=True)
+        if ("reinforce", "fp32") in results:
             encoder = encoder_seconds(env_name, opts)
             print(
                 json.dumps(
                     {
                         "env": env_name,
-                        "our_reinforce_s_per_batch": round(results["reinforce"], 3),
+                        "our_reinforce_s_per_batch": round(results["reinforce", "fp32"], 3),
                         "encoder_fwd_bwd_s": round(encoder, 3),
-                        "share_outside_encoder": round(1 - encoder / results["reinforce"], 3),
+                        "share_outside_encoder": round(1 - encoder / results["reinforce", "fp32"], 3),
                     }
                 ),
                 flush=True,
             )
         for eval_batch_size in opts.eval_batch_sizes:
-            our_rate, their_rate, same = greedy_rates(env_name, opts, eval_batch_size)
-            print(
-                json.dumps(
-                    {
-                        "env": env_name,
-                        "algo": "greedy_eval",
-                        "eval_batch_size": eval_batch_size,
-                        "ours_instances_per_s": round(our_rate, 1),
-                        "rl4co_instances_per_s": round(their_rate, 1),
-                        "speedup_ours_over_rl4co": round(our_rate / their_rate, 2),
-                        "share_of_equal_tour_costs": round(same, 3),
-                        **machine,
-                    }
-                ),
-                flush=True,
-            )
+            for dtype in opts.dtypes:
+                our_rate, their_rate, same = greedy_rates(env_name, opts, eval_batch_size, dtype)
+                print(
+                    json.dumps(
+                        {
+                            "env": env_name,
+                            "algo": "greedy_eval",
+                            "dtype": dtype,
+                            "eval_batch_size": eval_batch_size,
+                            "ours_instances_per_s": round(our_rate, 1),
+                            "rl4co_instances_per_s": round(their_rate, 1),
+                            "speedup_ours_over_rl4co": round(our_rate / their_rate, 2),
+                            "share_of_equal_tour_costs": round(same, 3),
+                            **machine,
+                        }
+                    ),
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

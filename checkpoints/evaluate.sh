@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The numbers of the README's table of shipped checkpoints, written next to each best.pt:
+# The numbers of docs/using.md's table of shipped checkpoints, written next to each best.pt:
 # greedy, x8 augmentation and multi-start on the first 1000 of Kool's test set, with per-instance
 # gaps to the reference solver (results/reference/, benchmarks/reference_solver.py); each checkpoint
 # on Kool's set of the next size (generalization; gaps to the reference where it has one, else to

@@ -1,4 +1,4 @@
-"""The README's tables of the shipped checkpoints, from the files checkpoints/evaluate.sh and
+"""The tables of the shipped checkpoints in docs/using.md, from the files checkpoints/evaluate.sh and
 checkpoints/kool/evaluate.sh write (ours, then Kool et al.'s pretrained models).
 
 python checkpoints/table.py

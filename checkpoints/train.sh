@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# How the shipped checkpoints were trained: POMO (the fastest learner per CPU minute, README: Table 4)
+# How the shipped checkpoints were trained: POMO (the fastest learner per CPU minute, docs/reproducing.md: Table 4)
 # at the paper's model and batch (6-layer AM, batch 256, lr 1e-4, G = 4), 25,600 fresh instances per
 # epoch (100 batches), validated on 1,000 of Kool's validation instances after every epoch. Each run
 # gets a wall-clock budget in minutes; at the budget SIGTERM stops it with last.pt saved, and a

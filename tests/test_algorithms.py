@@ -215,8 +215,8 @@ def test_ratio_is_exactly_one_without_parameter_change(tmp_path, script, normali
         script, tmp_path, "--env", "tsp10", *TINY, "--epochs", "1", "--lr", "0", "--normalization", normalization
     )
     _, scalars, _, _ = read_run(run_path)
-    assert all(v == 0.0 for _, v in scalars["losses/approx_kl"])
-    assert all(v == 0.0 for _, v in scalars["losses/clipfrac"])
+    for key in ("approx_kl", "clipfrac", "first_approx_kl", "first_clipfrac"):
+        assert all(v == 0.0 for _, v in scalars[f"losses/{key}"]), key
 
 
 def sampled_and_updated_log_likelihoods(tmp_path, script, *flags):
@@ -267,6 +267,11 @@ def test_rl4co_samples_the_full_batch_under_other_statistics(tmp_path, script):
     records = sampled_and_updated_log_likelihoods(tmp_path, script, "--rl4co")
     gaps = [abs(s - u) for s, updated in records.values() for u in updated]
     assert sum(gaps) / len(gaps) > 1e-3
+    # and the ratio at each batch's first update, before any step, is off 1 (lr 0: nothing else moves it)
+    _, run_path = run_in_process(
+        script, tmp_path / "kl", "--env", "tsp10", *TINY, "--epochs", "1", "--lr", "0", "--rl4co-full-batch-rollout"
+    )
+    assert all(v > 0.0 for _, v in read_run(run_path)[1]["losses/first_approx_kl"])
 
 
 # -- one real update lowers the loss it optimises -----------------------------------------------
@@ -321,12 +326,13 @@ def test_one_update_lowers_the_loss(algorithm):
 
 # -- subprocess runs of every script ------------------------------------------------------------
 
+FIRST_UPDATE_KEYS = {"losses/first_approx_kl", "losses/first_clipfrac"}
 EXTRA_TB_KEYS = {
     "reinforce.py": {"losses/entropy"},
     "pomo.py": {"val/cost_single", "test/cost_single"},
-    "grpo.py": {"losses/approx_kl", "losses/clipfrac", "losses/entropy"},
-    "p3o.py": {"losses/approx_kl", "losses/clipfrac", "losses/entropy"},
-    "ppo.py": {"losses/approx_kl", "losses/clipfrac", "losses/entropy", "losses/value_loss"},
+    "grpo.py": {"losses/approx_kl", "losses/clipfrac", "losses/entropy", *FIRST_UPDATE_KEYS},
+    "p3o.py": {"losses/approx_kl", "losses/clipfrac", "losses/entropy", *FIRST_UPDATE_KEYS},
+    "ppo.py": {"losses/approx_kl", "losses/clipfrac", "losses/entropy", "losses/value_loss", *FIRST_UPDATE_KEYS},
 }
 UPDATES_PER_BATCH = {"reinforce.py": 1, "pomo.py": 1, "grpo.py": 8, "p3o.py": 8, "ppo.py": 8}
 
@@ -439,3 +445,27 @@ def test_ppo_rl4co_critic_starts_from_the_actors_encoder(tmp_path):
     _, default_path = run_in_process("ppo.py", tmp_path / "d", "--env", "tsp10", *TINY, "--epochs", "1", "--lr", "0")
     default_critic = read_run(default_path)[3]["critic"]
     assert not torch.equal(default_critic["encoder.init_embed.weight"], last["model"]["encoder.init_embed.weight"])
+
+
+def test_rl4co_keeps_a_flag_given_explicitly_also_on_resume(tmp_path):
+    # `--rl4co --no-rl4co-clip-scaled-gradients`: RL4CO's set-up without that one part (issue 22's
+    # fp16 step-size runs), and `--max-grad-norm 2` beats the 0.5 that --rl4co implies for PPO.
+    flags = ["--env", "tsp10", *TINY, "--epochs", "1", "--rl4co", "--no-rl4co-clip-scaled-gradients"]
+    out, run_path = run_in_process("ppo.py", tmp_path, *flags, "--max_grad_norm=2")  # tyro's other spellings
+    assert "--no-rl4co-clip-scaled-gradients --max-grad-norm 2.0" in out and "--reuse-train-set" in out
+    args = read_run(run_path)[0]["args"]
+    assert not args["rl4co_clip_scaled_gradients"] and args["max_grad_norm"] == 2.0 and args["reuse_train_set"]
+    # a resume keeps the run's own choice, without repeating the flags
+    out, _ = run_in_process("ppo.py", tmp_path, "--resume", run_path, "--epochs", "2")
+    args = read_run(run_path)[0]["args"]
+    assert "--no-rl4co-clip-scaled-gradients --max-grad-norm 2.0" in out and args["epochs"] == 2
+    assert not args["rl4co_clip_scaled_gradients"] and args["max_grad_norm"] == 2.0
+    # without an explicit flag, --rl4co sets them all (GRPO)
+    out, run_path = run_in_process("grpo.py", tmp_path / "g", "--env", "tsp10", *TINY, "--epochs", "1", "--rl4co")
+    args = read_run(run_path)[0]["args"]
+    assert "--rl4co: --rl4co-full-batch-rollout --rl4co-clip-scaled-gradients" in out
+    assert args["rl4co_clip_scaled_gradients"] and args["rl4co_full_batch_rollout"]
+    # --rl4co cannot be added to a run that started without it: one line, exit 2
+    _, plain = run_in_process("grpo.py", tmp_path / "p", "--env", "tsp10", *TINY, "--epochs", "1")
+    code, err = exit_in_process("grpo.py", "--resume", plain, "--epochs", "2", "--rl4co")
+    assert code == 2 and "--rl4co cannot be added on --resume" in err

@@ -258,7 +258,7 @@ def _rank_gradients(rank, world, init_file, normalization, out):
 def test_the_averaged_gradient_of_two_ranks_is_the_single_process_gradient(tmp_path, normalization):
     """Each rank scores its half of the batch; backward_and_clip averages the gradients over the ranks.
     With instance norm that is exactly the one-process gradient of the whole batch (the loss is a mean
-    over equal halves). Batch norm normalizes over each rank's half: close, not equal (README)."""
+    over equal halves). Batch norm normalizes over each rank's half: close, not equal (docs/scale-out.md)."""
     import torch.multiprocessing as mp
 
     out = str(tmp_path / "grads")

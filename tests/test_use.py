@@ -1,6 +1,7 @@
 """Using a trained policy: load_policy at any size, the instance formats, solve and evaluate on files,
 the published optima of the stored TSPLIB/CVRPLIB instances, live progress, and bad input."""
 
+import glob
 import json
 import os
 import re
@@ -192,19 +193,31 @@ def read_opt_tour(path):
 
 
 def opt_tours():
-    folder = os.path.join(DATA, "tsplib")
-    return sorted(f[: -len(".opt.tour")] for f in os.listdir(folder) if f.endswith(".opt.tour"))
+    return sorted(
+        (group, f[: -len(".opt.tour")])
+        for group in ("tsplib", "tsplib_large")
+        for f in os.listdir(os.path.join(DATA, group))
+        if f.endswith(".opt.tour")
+    )
 
 
-@pytest.mark.parametrize("name", opt_tours())
-def test_real_tsplib_optimal_tours_cost_the_published_optimum(name):
+@pytest.mark.parametrize("group, name", opt_tours())
+def test_real_tsplib_optimal_tours_cost_the_published_optimum(group, name):
     """The parser and TSPLIB's nint EUC_2D convention give the published optimum for its tour."""
-    (inst,) = read_instances(os.path.join(DATA, "tsplib", f"{name}.tsp"))
+    (inst,) = read_instances(os.path.join(DATA, group, f"{name}.tsp"))
     assert inst.distance == "EUC_2D" and len(inst.coords) == int("".join(c for c in name if c.isdigit()))
-    tour = read_opt_tour(os.path.join(DATA, "tsplib", f"{name}.opt.tour"))
+    tour = read_opt_tour(os.path.join(DATA, group, f"{name}.opt.tour"))
     rows = [inst.node_ids.index(node) for node in tour]
     assert sorted(rows) == list(range(len(inst.coords)))
-    assert file_cost(inst, rows) == OPTIMA["tsplib"][name]
+    assert file_cost(inst, rows) == OPTIMA[group][name]
+
+
+@pytest.mark.parametrize("path", sorted(glob.glob(os.path.join(DATA, "tsplib_large", "*.tsp"))))
+def test_large_tsplib_instances_parse_with_their_stated_size_and_have_an_optimum(path):
+    (inst,) = read_instances(path)
+    name = os.path.basename(path)[: -len(".tsp")]
+    assert inst.distance == "EUC_2D" and len(inst.coords) == int("".join(c for c in name if c.isdigit()))
+    assert OPTIMA["tsplib_large"][name] > 0
 
 
 def read_sol(path):
@@ -440,7 +453,10 @@ def test_progress_prints_every_30_s_and_at_tenths_but_not_for_short_passes(monke
 
 def test_training_prints_its_precision_and_refuses_out_of_range_seeds(tmp_path, monkeypatch):
     out, run_path = run_in_process("pomo.py", tmp_path, "--env", "tsp10", *TINY, "--epochs", "1")
-    assert ": cpu, float32, " in out.splitlines()[0] and "autocast None" not in out
+    start = next(line for line in out.splitlines() if line.startswith("run "))
+    assert ": cpu, float32, " in start and "autocast None" not in out
+    # the start says why auto is fp32 where bf16 would be faster
+    assert ("--dtype auto is float32 on the CPU; this one has bf16 matrix units" in out) == common.bf16_matrix_units()
     instance = {"locs": torch.rand(3, 15, 2)}
     for name in ("best.pt", "last.pt"):  # a real run's checkpoints, used at another size
         with torch.inference_mode():

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The README's rows for Kool et al.'s pretrained models, written next to each epoch-99.pt: greedy on
+# The rows of docs/using.md for Kool et al.'s pretrained models, written next to each epoch-99.pt: greedy on
 # all 10,000 of Kool's test set; greedy, x8 augmentation and multi-start on the first 1000, with
 # per-instance gaps where results/reference/ has the reference (20 and 50 nodes); the next size
 # (20 -> 50, 50 -> 100, first 1000); tsp_100 on TSPLIB, cvrp_100 on CVRPLIB. Then: python checkpoints/table.py

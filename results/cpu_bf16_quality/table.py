@@ -1,4 +1,4 @@
-"""The README's bf16-against-fp32 quality table, from the runs of results/cpu_bf16_quality/run.sh.
+"""The bf16-against-fp32 quality table of docs/performance.md, from the runs of results/cpu_bf16_quality/run.sh.
 
 python results/cpu_bf16_quality/table.py
 """
