@@ -16,9 +16,11 @@ for env in tsp20 cvrp20; do
         root=results/bn_ratio/runs/${algo}_${ratio}
         flags=()
         if [ $ratio = full_batch ]; then flags+=(--rl4co-full-batch-rollout); fi
-        existing=$(ls -d "$root"/${env}__${algo}__${seed}__*/ 2>/dev/null | head -1 || true)
-        if [ -n "$existing" ] && [ -f "$existing/result.json" ]; then continue; fi
-        if [ -n "$existing" ] && [ -f "$existing/last.pt" ]; then
+        # the folder with a result.json (finished) or else a last.pt (to resume); none: a new run
+        finished=$(for d in "$root"/${env}__${algo}__${seed}__*/; do [ -f "$d/result.json" ] && echo "$d"; done 2>/dev/null | head -1 || true)
+        existing=$(for d in "$root"/${env}__${algo}__${seed}__*/; do [ -f "$d/last.pt" ] && echo "$d"; done 2>/dev/null | head -1 || true)
+        if [ -n "$finished" ]; then continue; fi
+        if [ -n "$existing" ]; then
           python $algo.py --resume "$existing"
         else
           python $algo.py --env $env --epochs 5 --n-layers 3 --train-size 5120 --val-size 1000 --test-size 1000 \

@@ -8,9 +8,11 @@ cd "$(dirname "$0")/../.."
 for algo in reinforce grpo; do
   for dtype in fp32 bf16; do
     root=results/cpu_bf16_quality/runs/${algo}_${dtype}
-    existing=$(ls -d "$root"/tsp20__*/ 2>/dev/null | head -1 || true)
-    if [ -n "$existing" ] && [ -f "$existing/result.json" ]; then continue; fi
-    if [ -n "$existing" ] && [ -f "$existing/last.pt" ]; then
+    # the folder with a result.json (finished) or else a last.pt (to resume); none: a new run
+    finished=$(for d in "$root"/tsp20__*/; do [ -f "$d/result.json" ] && echo "$d"; done 2>/dev/null | head -1 || true)
+    existing=$(for d in "$root"/tsp20__*/; do [ -f "$d/last.pt" ] && echo "$d"; done 2>/dev/null | head -1 || true)
+    if [ -n "$finished" ]; then continue; fi
+    if [ -n "$existing" ]; then
       python $algo.py --resume "$existing"
     else
       python $algo.py --env tsp20 --epochs 5 --train-size 51200 --val-size 1000 --test-size 2000 --seed 42 \

@@ -17,9 +17,11 @@ for algo in ppo grpo; do
     root=results/fp16_step_size/runs/${algo}_${clip}
     flags=(--rl4co)
     if [ $clip = unscaled ]; then flags+=(--no-rl4co-clip-scaled-gradients); fi
-    existing=$(ls -d "$root"/tsp20__*/ 2>/dev/null | head -1 || true)
-    if [ -n "$existing" ] && [ -f "$existing/result.json" ]; then continue; fi
-    if [ -n "$existing" ] && [ -f "$existing/last.pt" ]; then
+    # the folder with a result.json (finished) or else a last.pt (to resume); none: a new run
+    finished=$(for d in "$root"/tsp20__*/; do [ -f "$d/result.json" ] && echo "$d"; done 2>/dev/null | head -1 || true)
+    existing=$(for d in "$root"/tsp20__*/; do [ -f "$d/last.pt" ] && echo "$d"; done 2>/dev/null | head -1 || true)
+    if [ -n "$finished" ]; then continue; fi
+    if [ -n "$existing" ]; then
       python $algo.py --resume "$existing"
     else
       python $algo.py --env tsp20 --epochs 5 --train-size 6400 --val-size 1000 --test-size 2000 --seed 42 \

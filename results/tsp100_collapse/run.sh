@@ -17,8 +17,16 @@ case $name in
   *) echo "unknown run $name: expected rl4co_fp16 or textbook_fp32" >&2; exit 2 ;;
 esac
 root=results/tsp100_collapse/runs/$name
-existing=$(ls -d "$root"/tsp100__*/ 2>/dev/null | head -1 || true)
-if [ -n "$existing" ] && [ -f "$existing/last.pt" ]; then
+existing=$(for d in "$root"/tsp100__*/; do [ -f "$d/last.pt" ] && echo "$d"; done 2>/dev/null | head -1 || true)
+# A fresh clone has run (a)'s log but not its last.pt (29 MB): it continues from the committed state at
+# the end of epoch 0 (a resumed CPU run repeats the same batches, given the same thread count).
+state=results/tsp100_collapse/epoch0_state/rl4co_fp16_epoch0_last.pt
+committed=$(ls -d "$root"/tsp100__*/ 2>/dev/null | head -1 || true)
+if [ -z "$existing" ] && [ "$name" = rl4co_fp16 ] && [ -n "$committed" ] && [ -f "$state" ]; then
+  cp "$state" "$committed/last.pt"
+  existing=$committed
+fi
+if [ -n "$existing" ]; then
   exec python reinforce.py --resume "$existing" --epochs 4
 fi
 exec python reinforce.py --env tsp100 --epochs 4 --seed 42 --run-dir "$root" "${flags[@]}"

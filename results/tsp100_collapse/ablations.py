@@ -1,0 +1,79 @@
+"""Epoch 1 of the paper-size REINFORCE tsp100 run (--rl4co, fp16) beside its ablations, each resumed
+from the same state at the end of epoch 0 (results/tsp100_collapse/epoch0_state/) with one change:
+
+    python results/tsp100_collapse/ablations.py > results/tsp100_collapse/paper_size/ablations.md
+
+Runs (results/tsp100_collapse/runs/*/tsp100__reinforce__42__*): rl4co_fp16 (the run itself: eval mode
+after epoch 0, fp16 with RL4CO's set-up), ablate_train_mode_fp16 (--no-rl4co-eval-mode),
+ablate_eval_mode_fp32 (--dtype fp32), ablate_blend_baseline (--bl-warmup-epochs 2: epoch 1's
+baseline is half the exponential average of the sampled costs, half the frozen policy's greedy
+cost). First the run's epoch 0 every 40 batches, then epoch 1 every 5 batches per run: the sampled
+cost, the baseline's, the share of positive advantages, the batch-norm drift (running mean against
+the batch's own, in running standard deviations), the fp16 loss scale and the update norm (0 when the
+GradScaler skipped the step).
+"""
+
+import glob
+import os
+
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+RUNS = {
+    "rl4co_fp16": "--rl4co, fp16 (the run)",
+    "ablate_train_mode_fp16": "train mode (--no-rl4co-eval-mode)",
+    "ablate_eval_mode_fp32": "fp32 (--dtype fp32)",
+    "ablate_blend_baseline": "half exponential baseline (--bl-warmup-epochs 2)",
+}
+TAGS = [
+    ("charts/cost", "sampled cost", "{:.2f}"),
+    ("diagnostics/baseline_cost", "baseline cost", "{:.2f}"),
+    ("diagnostics/positive_advantages", "positive adv.", "{:.3f}"),
+    ("diagnostics/bn_drift", "BN drift", "{:.3f}"),
+    ("charts/loss_scale", "loss scale", "{:.0f}"),
+    ("charts/update_norm", "update norm", "{:.4f}"),
+]
+BATCHES_PER_EPOCH, BATCH = 391, 256
+
+
+def scalars(name):
+    paths = glob.glob(os.path.join(HERE, "runs", name, "tsp100__reinforce__42__*"))
+    if not paths:
+        return None
+    events = EventAccumulator(paths[0])
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    # step = training instances seen; batch i of the run (0-based over epochs) ends at (i + 1) * 256, but
+    # the epoch's last batch is 160 instances (100,000 = 390 x 256 + 160)
+    per_epoch = 100_000
+    out = {}
+    for tag, _, _ in TAGS:
+        if tag in tags:
+            for e in events.Scalars(tag):
+                epoch, within = divmod(e.step - 1, per_epoch)
+                out.setdefault((epoch, within // BATCH), {})[tag] = e.value
+    return out
+
+
+def table(rows, label):
+    print(f"| {label} | " + " | ".join(column for _, column, _ in TAGS) + " |")
+    print("|---|" + "---|" * len(TAGS))
+    for key, values in rows:
+        cells = [fmt.format(values[tag]) if tag in values else "" for tag, _, fmt in TAGS]
+        print(f"| {key} | " + " | ".join(cells) + " |")
+    print()
+
+
+main = scalars("rl4co_fp16")
+if main is None:
+    raise SystemExit("no run yet: bash results/tsp100_collapse/run.sh rl4co_fp16")
+print("### Epoch 0 of the run (warm-up: exponential baseline, train mode), every 40 batches\n")
+table([(f"0:{b}", main[0, b]) for b in range(0, BATCHES_PER_EPOCH, 40) if (0, b) in main], "epoch:batch")
+for name, label in RUNS.items():
+    run = scalars(name)
+    if run is None:
+        continue
+    rows = [(f"1:{b}", run[1, b]) for b in range(0, BATCHES_PER_EPOCH, 5) if (1, b) in run]
+    if rows:
+        print(f"### Epoch 1, {label}\n")
+        table(rows, "epoch:batch")
