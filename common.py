@@ -598,20 +598,21 @@ class AttentionModel(nn.Module):
         return logits.masked_fill(~feasible, float("-inf")).log_softmax(-1)
 
     # -- the policy API: sample, greedy, score -----------------------------------------------------
+    def checked_encode(self, instance: dict) -> Cache:
+        """`encode` after `check_instance` of the values (coordinates, demands): for what a caller passes in."""
+        check_instance(self.env, instance)
+        return self.encode(instance)
+
     def sample(self, instance, num_traj=1, multistart=False, temperature=1.0, cache=None, need_log_likelihood=True):
         """M = num_traj solutions per instance drawn from the policy at `temperature` (`decode`).
         cache: from `encode`, to share one encoder pass with `score`; None encodes here (after
         `check_instance` of the values)."""
-        if cache is None:
-            check_instance(self.env, instance)
-            cache = self.encode(instance)
+        cache = self.checked_encode(instance) if cache is None else cache
         return self.decode(instance, cache, "sample", num_traj, multistart, temperature, need_log_likelihood)
 
     def greedy(self, instance, num_traj=1, multistart=False, cache=None, need_log_likelihood=False) -> Decoded:
         """M = num_traj argmax solutions per instance (`decode`); multistart: one per forced start."""
-        if cache is None:
-            check_instance(self.env, instance)
-            cache = self.encode(instance)
+        cache = self.checked_encode(instance) if cache is None else cache
         return self.decode(instance, cache, "greedy", num_traj, multistart, 1.0, need_log_likelihood)
 
     # -- step-by-step decoding -------------------------------------------------------------------

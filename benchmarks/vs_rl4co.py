@@ -48,6 +48,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from common import ArgumentParser, AttentionModel, evaluate, generate, make_env
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PPO_EPOCHS, PPO_MINIBATCH_FRACTION = 2, 0.25  # both PPOs: K = 2 inner epochs over quarter-batch minibatches
 
 
 def ours(algo, env_name, opts, dtype="fp32"):
@@ -133,8 +134,8 @@ def rl4co_model(algo, env_name, opts):
             rl4co_env,
             policy,
             clip_range=0.2,
-            ppo_epochs=2,
-            mini_batch_size=0.25,
+            ppo_epochs=PPO_EPOCHS,
+            mini_batch_size=PPO_MINIBATCH_FRACTION,
             vf_lambda=0.5,
             entropy_lambda=0.0,
             max_grad_norm=1.0,
@@ -226,16 +227,27 @@ def rl4co_policy_like(policy: AttentionModel, rl4co_env):
     return theirs.eval()
 
 
+def cpu_autocast(dtype):
+    """bf16 autocast on the CPU for dtype "bf16", a no-op context for "fp32"."""
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bf16")
+
+
+def twin_policies(env_name):
+    """(our untrained policy, RL4CO's env, RL4CO's policy carrying the same weights), seed 0."""
+    env = make_env(env_name)
+    torch.manual_seed(0)
+    policy = AttentionModel(env)
+    rl4co_env = rl4co_env_for(env_name)
+    return policy, rl4co_env, rl4co_policy_like(policy, rl4co_env)
+
+
 def greedy_rates(env_name, opts, eval_batch_size, dtype="fp32"):
     """Greedy evaluation instances/s (ours, RL4CO's) and the share of equal tour costs: the same
     instances, the same weights, the same batch size, the same precision (bf16: both under bf16
     autocast, ours through `evaluate(amp_dtype=...)`); the two alternate for max(rounds, 3) passes
     over `--eval-size` instances and the median rates are returned."""
-    env = make_env(env_name)
-    torch.manual_seed(0)
-    policy = AttentionModel(env).eval()
-    rl4co_env = rl4co_env_for(env_name)
-    their_policy = rl4co_policy_like(policy, rl4co_env)
+    policy, rl4co_env, their_policy = twin_policies(env_name)
+    policy.eval()  # rl4co_policy_like returns theirs in eval mode
     batches = [
         rl4co_env.reset(rl4co_env.generator(batch_size=[eval_batch_size]))
         for _ in range(-(-opts.eval_size // eval_batch_size))
@@ -244,16 +256,15 @@ def greedy_rates(env_name, opts, eval_batch_size, dtype="fp32"):
     num_instances = data["locs"].shape[0]
 
     amp_dtype = torch.bfloat16 if dtype == "bf16" else None
-    their_autocast = lambda: torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp_dtype is not None)  # noqa: E731
 
     def theirs_pass():
-        with torch.inference_mode(), their_autocast():
+        with torch.inference_mode(), cpu_autocast(dtype):
             return torch.cat(
                 [-their_policy(td.clone(), rl4co_env, phase="test", decode_type="greedy")["reward"] for td in batches]
             )
 
     evaluate(policy, {k: v[:eval_batch_size] for k, v in data.items()}, eval_batch_size, amp_dtype=amp_dtype)  # warm-up
-    with torch.inference_mode(), their_autocast():
+    with torch.inference_mode(), cpu_autocast(dtype):
         their_policy(batches[0].clone(), rl4co_env, phase="test", decode_type="greedy")  # warm-up
     ours_rates, theirs_rates = [], []
     for _ in range(max(opts.rounds, 3)):
@@ -284,22 +295,18 @@ def encoder_floor(env_name, opts, batch_size, dtype="fp32"):
     """Median seconds of one encoder forward + backward at `batch_size`, ours and RL4CO's, alternating
     (same weights, same instances). A PPO update runs two of them (actor and critic) whatever the
     implementation, so 2 x updates x this bounds how fast either PPO batch can be."""
-    env = make_env(env_name)
-    torch.manual_seed(0)
-    policy = AttentionModel(env).train()
-    rl4co_env = rl4co_env_for(env_name)
-    their_policy = rl4co_policy_like(policy, rl4co_env).train()
+    policy, rl4co_env, their_policy = twin_policies(env_name)
+    policy.train(), their_policy.train()
     td = rl4co_env.reset(rl4co_env.generator(batch_size=[batch_size]))
     instance = as_our_instances([td])
-    autocast = lambda: torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bf16")  # noqa: E731
     ours_s, theirs_s = [], []
     for repeat in range(opts.warmup + 5):
         start = time.perf_counter()
-        with autocast():
+        with cpu_autocast(dtype):
             nodes = policy.encoder(instance)  # the bare encoder, as theirs (no decoder projections)
         nodes.float().square().mean().backward()
         middle = time.perf_counter()
-        with autocast():
+        with cpu_autocast(dtype):
             h, _ = their_policy.encoder(td.clone())
         h.float().square().mean().backward()
         end = time.perf_counter()
@@ -360,9 +367,9 @@ def main():
                 if algo == "ppo" and their_times[dtype]:
                     # Where the time goes: both PPOs run 2 encoders (actor, critic) forward and backward per
                     # update; that floor is common to both, and the speed-up cannot exceed RL4CO's batch over it.
-                    minibatch = int(opts.batch_size * 0.25)
+                    minibatch = int(opts.batch_size * PPO_MINIBATCH_FRACTION)
                     ours_enc, theirs_enc = encoder_floor(env_name, opts, minibatch, dtype)
-                    floor = 2 * 8 * ours_enc
+                    floor = 2 * PPO_EPOCHS * round(1 / PPO_MINIBATCH_FRACTION) * ours_enc  # 2 encoders x 8 updates
                     row.update(
                         encoder_fwd_bwd_s_at_minibatch={"ours": round(ours_enc, 3), "rl4co": round(theirs_enc, 3)},
                         ours_share_in_update_encoders=round(floor / ours_s, 3),

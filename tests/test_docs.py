@@ -4,6 +4,7 @@ program has, and the cheap commands run for real at tiny sizes (slow suite)."""
 
 import contextlib
 import dataclasses
+import functools
 import glob
 import importlib
 import io
@@ -158,13 +159,9 @@ def module_flags(module):
     return {flag for line in option_lines for flag in re.findall(r"(?<![\w-])(--?[a-zA-Z][\w-]*)", line)}
 
 
-FLAG_CACHE = {}
-
-
+@functools.cache
 def known_flags(kind, target):
-    if (kind, target) not in FLAG_CACHE:
-        FLAG_CACHE[kind, target] = script_flags(target) if kind == "script" else module_flags(target)
-    return FLAG_CACHE[kind, target]
+    return script_flags(target) if kind == "script" else module_flags(target)
 
 
 @pytest.mark.parametrize("doc", DOCS)

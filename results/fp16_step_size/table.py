@@ -46,7 +46,8 @@ def per_epoch(scalars, tag, train_size, how="mean"):
 
 
 runs = {key: load(*key) for key in RUNS}
-train_size = 6400
+# the epoch size the runs were made with (run.sh), from a finished run's flags
+train_size = next((run[1]["args"]["train_size"] for run in runs.values() if run and run[1]), 6400)
 print("| algorithm | epoch | update norm, clip of scaled grads | update norm, clip of true grads | ratio "
       "| loss scale (end) | grad norm, scaled / true clip | val cost, scaled / true clip |")  # fmt: skip
 print("|---|---|---|---|---|---|---|---|")

@@ -33,7 +33,8 @@ TAGS = [
     ("charts/loss_scale", "loss scale", "{:.0f}"),
     ("charts/update_norm", "update norm", "{:.4f}"),
 ]
-BATCHES_PER_EPOCH, BATCH = 391, 256
+EPOCH_SIZE, BATCH = 100_000, 256  # the paper's epoch: 390 batches of 256 and one of 160
+BATCHES_PER_EPOCH = -(-EPOCH_SIZE // BATCH)  # 391
 
 
 def scalars(name):
@@ -43,14 +44,11 @@ def scalars(name):
     events = EventAccumulator(paths[0])
     events.Reload()
     tags = set(events.Tags()["scalars"])
-    # step = training instances seen; batch i of the run (0-based over epochs) ends at (i + 1) * 256, but
-    # the epoch's last batch is 160 instances (100,000 = 390 x 256 + 160)
-    per_epoch = 100_000
-    out = {}
+    out = {}  # (epoch, batch) -> {tag: value}; step = training instances seen by the batch's end
     for tag, _, _ in TAGS:
         if tag in tags:
             for e in events.Scalars(tag):
-                epoch, within = divmod(e.step - 1, per_epoch)
+                epoch, within = divmod(e.step - 1, EPOCH_SIZE)
                 out.setdefault((epoch, within // BATCH), {})[tag] = e.value
     return out
 
