@@ -49,9 +49,9 @@ from torch.utils.tensorboard import SummaryWriter
 # 1. Environments, generators, fixed datasets
 # ---------------------------------------------------------------------------------------------
 
-# Vehicle capacity per number of customers: Kool et al. (10-100); 200 -> 80 follows the later
-# literature. Any other size takes the capacity of the nearest listed size (ties: the larger).
-CVRP_CAPACITY = {10: 20.0, 20: 30.0, 50: 40.0, 100: 50.0, 200: 80.0}
+# Vehicle capacity per number of customers: Kool et al. (10-100); 200 -> 80, 500 -> 100 (BQ-NCO, LEHD) follow
+# the later literature. Any other size takes the capacity of the nearest listed size (ties: the larger).
+CVRP_CAPACITY = {10: 20.0, 20: 30.0, 50: 40.0, 100: 50.0, 200: 80.0, 500: 100.0}
 
 
 def cvrp_capacity(num_loc: int) -> float:

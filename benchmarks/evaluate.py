@@ -40,7 +40,14 @@ except ModuleNotFoundError as missing:  # `python benchmarks/evaluate.py`: the r
     sys.exit(2)
 import torch
 
-from benchmarks.solve import MODES, best_solutions, check_options, solve_instances, trajectories_per_instance
+from benchmarks.solve import (
+    MODES,
+    best_solutions,
+    check_options,
+    instances_per_pass,
+    solve_instances,
+    trajectories_per_instance,
+)
 from common import (
     ArgumentParser,
     AttentionModel,
@@ -69,6 +76,21 @@ PUBLISHED_REFERENCE = {
 def best_costs(policy: AttentionModel, instance: dict, mode: str, num_starts: int, num_samples: int, beam_width=16):
     """Best cost per instance (B,) under `mode`, every solution checked (benchmarks.solve.best_solutions)."""
     return best_solutions(policy, instance, mode, num_starts, num_samples, beam_width)[1]
+
+
+def peak_memory_mib(device: torch.device) -> float:
+    """The memory high-water mark in MiB. CUDA: the allocator's peak since the last
+    torch.cuda.reset_peak_memory_stats() (the tensors alone). CPU: the process's peak resident set, which
+    also holds Python, torch, the model and the data, and never goes down: one mode per process gives
+    that mode's peak. NaN where the platform does not say (Windows)."""
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**20
+    try:
+        import resource
+    except ImportError:
+        return math.nan
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
+    return peak / (2**20 if sys.platform == "darwin" else 2**10)
 
 
 def gap_percent(mean_cost: float, env_name: str, size: int, reference) -> tuple:
@@ -101,7 +123,7 @@ def evaluate_files(parser, policy, opts) -> None:
     except (OSError, ValueError) as error:  # json.JSONDecodeError and InstanceError are ValueErrors
         parser.error(str(error))
     check_options(parser, policy, instances, opts)  # the same checks as solve's
-    costs = {}
+    costs, seconds = {}, {}
     for mode in opts.modes:
         start = time.perf_counter()
         try:
@@ -117,7 +139,7 @@ def evaluate_files(parser, policy, opts) -> None:
             )
         except ValueError as error:  # an overloaded route in the file's units (InstanceError)
             parser.error(str(error))
-        costs[mode] = [row["cost"] for row in results]
+        costs[mode], seconds[mode] = [row["cost"] for row in results], [row["time_s"] for row in results]
         print(f"{mode}: {len(results)} instances in {time.perf_counter() - start:.1f}s", file=sys.stderr, flush=True)
     rows = []
     for i, inst in enumerate(instances):
@@ -130,6 +152,7 @@ def evaluate_files(parser, policy, opts) -> None:
                 "optimum": optimum,
                 "costs": {m: costs[m][i] for m in opts.modes},
                 "gaps_percent": gaps,
+                "seconds": {m: seconds[m][i] for m in opts.modes},
             }
         )
     known = [r for r in rows if r["optimum"]]  # the mean gap is over the instances with a known optimum
@@ -185,7 +208,9 @@ def main():
     parser.add_argument("--num-starts", type=int, default=0, help="multi-start N (0: every node / customer)")
     parser.add_argument("--num-samples", type=int, default=100, help="S for the sample mode")
     parser.add_argument("--beam-width", type=int, default=16, help="K for the beam modes")
-    parser.add_argument("--batch-size", type=int, default=256, help="trajectories per pass are about this x 4")
+    parser.add_argument(
+        "--batch-size", type=int, default=256, help="trajectories per pass are about this x 4 (fewer above 100 nodes)"
+    )
     parser.add_argument("--reference", help="JSON list of per-instance reference costs for the test set")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--json", action="store_true", help="one JSON line per mode instead of the table")
@@ -215,7 +240,11 @@ def main():
     rows = []
     for mode in opts.modes:
         per_instance = trajectories_per_instance(mode, env.num_loc, num_starts, opts.num_samples, opts.beam_width)
-        batch_size = max(1, 4 * opts.batch_size // per_instance)
+        batch_size = instances_per_pass(
+            opts.batch_size, mode, env.num_loc, num_starts, opts.num_samples, opts.beam_width
+        )
+        if opts.device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(opts.device)
         start, costs, done, total = time.perf_counter(), [], 0, 0.0
         progress = Progress(mode, opts.test_size, file=sys.stderr)
         for begin in range(0, opts.test_size, batch_size):
@@ -238,6 +267,8 @@ def main():
                 "gap_percent": gap,
                 "gap_against": against,
                 "instances_per_s": opts.test_size / seconds,
+                "instances_per_pass": batch_size,
+                "peak_memory_mib": peak_memory_mib(opts.device),
             }
         )
     if opts.json:

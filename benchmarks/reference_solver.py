@@ -94,8 +94,9 @@ def main():
         cache["costs"].append(tour_cost(env, instance, actions).item())
         if (index + 1) % 50 == 0 or index + 1 == opts.size:
             os.makedirs(os.path.dirname(opts.out) or ".", exist_ok=True)
-            with open(opts.out, "w") as f:
+            with open(opts.out + ".tmp", "w") as f:  # then renamed: an interrupted write leaves the old cache whole
                 json.dump(cache, f)
+            os.replace(opts.out + ".tmp", opts.out)
             print(
                 f"{index + 1}/{opts.size}: mean {np.mean(cache['costs']):.4f} ({time.time() - start:.0f}s)", flush=True
             )

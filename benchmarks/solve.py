@@ -29,6 +29,7 @@ is one line and exit status 2, before any solving.
 
 import argparse
 import json
+import math
 import os
 import re
 import sys
@@ -96,6 +97,15 @@ def trajectories_per_instance(mode: str, nodes: int, num_starts: int, num_sample
     return {**per_mode, "beam": width, "aug_beam": 8 * width}[mode]
 
 
+def instances_per_pass(batch_size: int, mode: str, nodes: int, num_starts: int, num_samples: int, beam_width=16) -> int:
+    """Instances decoded together: about 4 x batch_size trajectories up to 100 nodes, then fewer by (n / 100)^2.
+    Why: the encoder holds each layer's (instances, heads, n, n) attention scores, so a pass of a fixed
+    number of instances grows with n^2 (1,024 tsp500 instances: 8 GiB per layer, float32). Scaled so,
+    a pass at any n needs about the memory of one at n = 100 (1,024 x 8 x 101^2 x 4 bytes = 0.3 GiB)."""
+    per_instance = trajectories_per_instance(mode, nodes, num_starts, num_samples, beam_width)
+    return max(1, 4 * batch_size // per_instance // max(1, math.ceil((nodes / 100) ** 2)))
+
+
 def solve_instances(
     policy,
     instances: list,
@@ -115,7 +125,7 @@ def solve_instances(
         groups[len(inst.coords)].append(index)
     results, done, progress = [None] * len(instances), 0, Progress(mode, len(instances), file=sys.stderr)
     for nodes, indices in groups.items():
-        per_pass = max(1, 4 * batch_size // trajectories_per_instance(mode, nodes, num_starts, num_samples, beam_width))
+        per_pass = instances_per_pass(batch_size, mode, nodes, num_starts, num_samples, beam_width)
         for begin in range(0, len(indices), per_pass):
             chunk = indices[begin : begin + per_pass]
             batch = to_batch([instances[i] for i in chunk], device, rescale)
@@ -268,7 +278,9 @@ def main(argv=None):
     parser.add_argument("--num-starts", type=int, default=0, help="multi-start N (0: every node / customer)")
     parser.add_argument("--num-samples", type=int, default=100, help="S for the sample mode")
     parser.add_argument("--beam-width", type=int, default=16, help="K for the beam modes")
-    parser.add_argument("--batch-size", type=int, default=256, help="trajectories per pass are about this x 4")
+    parser.add_argument(
+        "--batch-size", type=int, default=256, help="trajectories per pass are about this x 4 (fewer above 100 nodes)"
+    )
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--out", help="write the solutions here (JSON)")
     parser.add_argument("--write-solutions", metavar="DIR", help="also write a .tour (TSP) or .sol (CVRP) per instance")

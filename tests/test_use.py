@@ -364,6 +364,13 @@ def test_best_solutions_are_the_best_of_their_mode(tmp_path):
     assert (cost <= greedy + 1e-6).all()
 
 
+def test_passes_shrink_with_n_squared_above_100_nodes():
+    per_pass = solve_module.instances_per_pass
+    assert [per_pass(256, "greedy", n, 0, 1) for n in (20, 100, 101, 200, 500, 1000)] == [1024, 1024, 512, 256, 40, 10]
+    assert per_pass(256, "aug", 50, 0, 1) == 128 and per_pass(256, "aug", 500, 0, 1) == 5
+    assert per_pass(256, "sample", 5000, 0, 1280) == 1  # never none
+
+
 def run_tool(module, argv, monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", [module.__name__, *argv])
     with pytest.raises(SystemExit) as stop:
@@ -384,6 +391,10 @@ def test_evaluate_on_another_size_and_on_tsplib_files(tmp_path, monkeypatch, cap
     policy = load_policy(ckpt)
     data = common.kool_dataset(make_env("tsp20"), "test", 16)
     assert rows[0]["mean_cost"] == pytest.approx(common.evaluate(policy, data).double().mean().item(), abs=1e-5)
+    # what a large-n study reads: the pass size and the process's peak memory (at least the model's bytes)
+    assert [r["instances_per_pass"] for r in rows] == [1024, 1024 // 20]
+    model_mib = sum(p.numel() * 4 for p in policy.parameters()) / 2**20
+    assert all(model_mib < r["peak_memory_mib"] < 2**20 for r in rows)
     mine = str(tmp_path / "mine.tsp")  # a user's instance: no published optimum
     write_tsplib(mine, random_instances("tsp", 1, 30, scale=1000.0)[0]._replace(name="mine", distance="EUC_2D"))
     files = [os.path.join(DATA, "tsplib", f) for f in ("eil51.tsp", "st70.tsp")] + [mine]
@@ -395,6 +406,7 @@ def test_evaluate_on_another_size_and_on_tsplib_files(tmp_path, monkeypatch, cap
     for row in per_instance:
         assert row["optimum"] == OPTIMA["tsplib"][row["name"]]
         assert row["gaps_percent"]["greedy"] == pytest.approx(100 * (row["costs"]["greedy"] / row["optimum"] - 1))
+        assert 0 < row["seconds"]["greedy"] < 60
     assert summary["mean_gap_percent"]["greedy"] == pytest.approx(
         np.mean([r["gaps_percent"]["greedy"] for r in per_instance])
     )

@@ -1,0 +1,127 @@
+"""The larger-instances table and figure (issue 23, item 3) from results/large_n/rows.jsonl (run.sh
+evaluate), tsplib_large.jsonl and limits.jsonl (limits.py): writes results/large_n/table.md and, where
+matplotlib is installed, results/large_n/gap.png (gap against n, one line per problem and mode).
+
+    python results/large_n/table.py
+"""
+
+import json
+import math
+import os
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(os.path.dirname(HERE))
+
+
+def read_jsonl(name: str) -> list:
+    path = os.path.join(HERE, name)
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def reference_note(env: str) -> str:
+    with open(os.path.join(ROOT, "results", "reference", f"{env}_test.json")) as f:
+        cache = json.load(f)
+    settings = ", ".join(f"{k} {v}" for k, v in cache["settings"].items() if k != "seed")
+    return f"{cache['solver'].split(' ')[0]} ({settings})"
+
+
+def main():
+    rows = read_jsonl("rows.jsonl")
+    if not rows:
+        sys.exit("no results/large_n/rows.jsonl: run `bash results/large_n/run.sh evaluate` first")
+    by = {(r["env"], r["mode"]): r for r in rows}
+    lines = [
+        "### Kool's generator and test seed at growing n: the shipped tsp50 and cvrp50 checkpoints",
+        "",
+        "Gap = mean cost / mean reference cost - 1 over the same instances. Time and memory: one process per",
+        "mode, 2 threads; peak memory is the process's resident high-water mark (Python, torch and the",
+        "model included, ~250 MiB), instances per pass scaled by (100 / n)^2 above 100 nodes.",
+        "",
+        "| env | instances | reference | greedy gap | x8 gap | greedy s/instance | x8 s/instance | "
+        "greedy peak MiB | x8 peak MiB |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    envs = sorted({r["env"] for r in rows}, key=lambda e: (e.rstrip("0123456789"), int(e.lstrip("tscvrp"))))
+    for env in envs:
+        greedy, aug = by.get((env, "greedy")), by.get((env, "aug"))
+        if not greedy or not aug:
+            continue
+        lines.append(
+            f"| {env} | {greedy['instances']} | {reference_note(env)} | {greedy['gap_percent']:.2f}% | "
+            f"{aug['gap_percent']:.2f}% | {1 / greedy['instances_per_s']:.4f} | {1 / aug['instances_per_s']:.4f} | "
+            f"{greedy['peak_memory_mib']:.0f} | {aug['peak_memory_mib']:.0f} |"
+        )
+    tsplib = [r for r in read_jsonl("tsplib_large.jsonl") if "name" in r]
+    if tsplib:
+        lines += [
+            "",
+            "### TSPLIB, 280 to 1,002 nodes (tsp50 checkpoint; gaps to the published optima, data/optima.json)",
+            "",
+            "| instance | nodes | optimum | greedy | greedy gap | x8 | x8 gap | greedy s | x8 s |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in sorted(tsplib, key=lambda r: r["nodes"]):
+            c, g, s = r["costs"], r["gaps_percent"], r.get("seconds", {})
+            lines.append(
+                f"| {r['name']} | {r['nodes']} | {r['optimum']:.0f} | {c['greedy']:.0f} | {g['greedy']:.2f}% | "
+                f"{c['aug']:.0f} | {g['aug']:.2f}% | {s.get('greedy', math.nan):.2f} | {s.get('aug', math.nan):.2f} |"
+            )
+    limits = read_jsonl("limits.jsonl")
+    if limits:
+        lines += [
+            "",
+            "### Where time and memory run out (limits.py: tsp50 policy, one process per row, 2 threads)",
+            "",
+            "Added peak = the pass's resident high-water mark above the loaded process's. Attention = one",
+            "encoder layer's (instances, 8 heads, n, n) float32 scores; scoring = the re-scoring pass's",
+            "(B, 1, T = n, n) float32 log-probabilities; at batch 256 = the added peak x 256 / 8.",
+            "",
+            "| pass | n | instances | s/instance | added peak MiB | attention MiB | scoring MiB | at batch 256 GiB |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for r in limits:
+            lines.append(
+                f"| {r['kind']} | {r['n']} | {r['instances']} | {r['seconds_per_instance']:.3f} | "
+                f"{r['peak_added_mib']:.0f} | {r['attention_scores_one_layer_mib']:.0f} | "
+                f"{r.get('scoring_tensor_mib', math.nan):.0f} | {r.get('paper_batch_estimate_gib', math.nan):.1f} |"
+            )
+    with open(os.path.join(HERE, "table.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib is not installed: no gap.png (pip install matplotlib)", file=sys.stderr)
+        return
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for problem in ("tsp", "cvrp"):
+        for mode, style in (("greedy", "-o"), ("aug", "--s")):
+            points = sorted(
+                (int(r["env"][len(problem) :]), r["gap_percent"])
+                for r in rows
+                if r["env"].rstrip("0123456789") == problem and r["mode"] == mode
+            )
+            if points:
+                label = f"{problem.upper()} {'greedy' if mode == 'greedy' else 'x8 augmentation'}"
+                ax.plot(*zip(*points), style, label=label)
+    ax.axvline(50, color="grey", linewidth=0.8, linestyle=":")
+    ax.set_xscale("log")
+    ax.set_xticks([20, 50, 100, 200, 500], ["20", "50\n(trained)", "100", "200", "500"])
+    ax.set_xlabel("n (nodes or customers)")
+    ax.set_ylabel("gap to LKH / HGS (%)")
+    ax.set_title("tsp50 and cvrp50 checkpoints at other sizes")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(os.path.join(HERE, "gap.png"), dpi=120)
+    print("wrote results/large_n/gap.png")
+
+
+if __name__ == "__main__":
+    main()
