@@ -66,7 +66,12 @@ def test_make_env_rejects_bad_names(name):
 
 def test_capacity_rule_for_unlisted_sizes():
     assert cvrp_capacity(15) == 30.0  # tie between 10 and 20 goes to the larger size
-    assert cvrp_capacity(75) == 50.0 and cvrp_capacity(60) == 40.0 and cvrp_capacity(300) == 80.0 and cvrp_capacity(500) == 100.0
+    assert (
+        cvrp_capacity(75) == 50.0
+        and cvrp_capacity(60) == 40.0
+        and cvrp_capacity(300) == 80.0
+        and cvrp_capacity(500) == 100.0
+    )
 
 
 def test_generator_ranges_and_seeding():
