@@ -98,12 +98,13 @@ def trajectories_per_instance(mode: str, nodes: int, num_starts: int, num_sample
 
 
 def instances_per_pass(batch_size: int, mode: str, nodes: int, num_starts: int, num_samples: int, beam_width=16) -> int:
-    """Instances decoded together: about 4 x batch_size trajectories up to 100 nodes, then fewer by (n / 100)^2.
-    Why: the encoder holds each layer's (instances, heads, n, n) attention scores, so a pass of a fixed
-    number of instances grows with n^2 (1,024 tsp500 instances: 8 GiB per layer, float32). Scaled so,
-    a pass at any n needs about the memory of one at n = 100 (1,024 x 8 x 101^2 x 4 bytes = 0.3 GiB)."""
+    """Instances decoded together: about 4 x batch_size trajectories up to 100 nodes, then fewer by n / 100.
+    Why: a pass's memory is linear in n per trajectory. The decoder's cache holds (instances, n, D)
+    tensors, each step's tensors are (trajectories, n), and the encoder's fused attention kernel does not
+    store the (instances, heads, n, n) scores (results/large_n/limits.py measures this). So a pass at any n
+    needs about the memory of one at n = 100."""
     per_instance = trajectories_per_instance(mode, nodes, num_starts, num_samples, beam_width)
-    return max(1, 4 * batch_size // per_instance // max(1, math.ceil((nodes / 100) ** 2)))
+    return max(1, 4 * batch_size // per_instance // max(1, math.ceil(nodes / 100)))
 
 
 def solve_instances(

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Larger instances (issue 23, item 3): the shipped tsp50 and cvrp50 checkpoints on Kool's generator and
+# Larger instances (issue 23, item 3): the shipped tsp50 and cvrp50 checkpoints, and Kool et al.'s pretrained
+# tsp_50 and cvrp_50 (checkpoints/kool/), on Kool's generator and
 # test seed (1234) at n = 20, 50, 100, 200, 500; 1,000 instances up to 100 nodes, 200 at 200, 100 at 500.
 #   bash results/large_n/run.sh references   # LKH (elkai) / HGS (hygese) costs, cached in results/reference/
 #   bash results/large_n/run.sh evaluate     # greedy and x8 per n, one process per mode (its own peak memory)
@@ -26,10 +27,15 @@ for problem in tsp cvrp; do
         python -m benchmarks.reference_solver --env "$env" --size "$size" --out "$ref" "${settings[@]}"
         ;;
       evaluate)
-        for mode in greedy aug; do
-          if grep -q "\"env\": \"$env\", \"mode\": \"$mode\"" "$out"; then continue; fi
-          python -m benchmarks.evaluate "checkpoints/${problem}50/best.pt" --env "$env" --test-size "$size" \
-            --modes $mode --reference "$ref" --json >> "$out"
+        # ours (shipped, CPU-trained) and Kool et al.'s pretrained 50-node model (100 epochs on a GPU)
+        for ckpt in "checkpoints/${problem}50/best.pt" "checkpoints/kool/${problem}_50/epoch-99.pt"; do
+          for mode in greedy aug; do
+            if grep -q "\"checkpoint\": \"$ckpt\", \"trained_on\": \"${problem}50\", \"env\": \"$env\", \"mode\": \"$mode\"" "$out"; then
+              continue
+            fi
+            python -m benchmarks.evaluate "$ckpt" --env "$env" --test-size "$size" --modes $mode --reference "$ref" \
+              --json >> "$out"
+          done
         done
         ;;
       *) echo "unknown step $step: expected references or evaluate" >&2; exit 2 ;;
@@ -37,8 +43,12 @@ for problem in tsp cvrp; do
   done
 done
 # TSPLIB from 280 to 1,002 nodes (data/tsplib_large/, optima in data/optima.json), gaps to the optima
-if [ "$step" = evaluate ] && [ ! -s results/large_n/tsplib_large.jsonl ]; then
-  python -m benchmarks.evaluate checkpoints/tsp50/best.pt --files data/tsplib_large/*.tsp --modes greedy aug --json \
-    > results/large_n/tsplib_large.jsonl.tmp
-  mv results/large_n/tsplib_large.jsonl.tmp results/large_n/tsplib_large.jsonl
+if [ "$step" = evaluate ]; then
+  for pair in "checkpoints/tsp50/best.pt tsplib_large" "checkpoints/kool/tsp_50/epoch-99.pt tsplib_large_kool"; do
+    read -r ckpt name <<< "$pair"
+    if [ -s "results/large_n/$name.jsonl" ]; then continue; fi
+    python -m benchmarks.evaluate "$ckpt" --files data/tsplib_large/*.tsp --modes greedy aug --json \
+      > "results/large_n/$name.jsonl.tmp"
+    mv "results/large_n/$name.jsonl.tmp" "results/large_n/$name.jsonl"
+  done
 fi

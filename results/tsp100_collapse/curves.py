@@ -1,0 +1,121 @@
+"""Per-epoch summary and per-batch curves of the paper-size REINFORCE tsp100 runs (run.sh's (a) and (b),
+and the epoch-1 ablations of ablations.py), from their TensorBoard logs:
+
+    python results/tsp100_collapse/curves.py   # writes paper_size/epochs.md and, with matplotlib, paper_size/curves.png
+
+Per run and epoch: batches logged, greedy validation cost (10,000 of Kool's validation instances), the
+frozen baseline's greedy cost and whether the baseline was replaced, the sampled training cost (mean,
+max, mean of the last 20 batches), the batch-norm drift (mean and max: the running mean against the
+batch's own, in running standard deviations), the share of positive advantages, the saturated logits
+(|tanh| > 0.99, measured at the epoch's end), the gradient norm (mean over the finite ones: a step the GradScaler skips has an infinite one) and, under fp16, the loss scale at the
+epoch's end and the steps the GradScaler skipped in the epoch.
+"""
+
+import glob
+import math
+import os
+import statistics
+import sys
+
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+RUNS = {
+    "rl4co_fp16": "(a) --rl4co, fp16",
+    "textbook_fp32": "(b) textbook, fp32",
+    "ablate_train_mode_fp16": "(a) from epoch 0, train mode",
+    "ablate_eval_mode_fp32": "(a) from epoch 0, fp32",
+    "ablate_blend_baseline": "(a) from epoch 0, --bl-warmup-epochs 2",
+}
+EPOCH_SIZE, BATCH = 100_000, 256
+
+
+def load(name):
+    paths = glob.glob(os.path.join(HERE, "runs", name, "tsp100__reinforce__42__*"))
+    if not paths:
+        return None
+    events = EventAccumulator(paths[0], size_guidance={"scalars": 0})  # 0: keep every point
+    events.Reload()
+    return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
+
+
+def per_batch(run, tag, epoch):
+    """The values of a per-batch tag in one epoch (step = training instances seen at the batch's end)."""
+    return [v for step, v in run.get(tag, []) if (step - 1) // EPOCH_SIZE == epoch]
+
+
+def per_epoch(run, tag, epoch):
+    """A per-epoch tag's value (step = the epoch), or None."""
+    values = [v for step, v in run.get(tag, []) if step == epoch]
+    return values[-1] if values else None
+
+
+def fmt(value, spec):
+    return "" if value is None else format(value, spec)
+
+
+def main():
+    lines = [
+        "| run | epoch | batches | val cost | baseline (replaced) | sampled cost: mean / max / last 20 | "
+        "BN drift: mean / max | positive adv. | saturated logits | grad norm | loss scale (skips) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    runs = {name: load(name) for name in RUNS}
+    for name, label in RUNS.items():
+        run = runs[name]
+        if run is None:
+            continue
+        epochs = sorted({(step - 1) // EPOCH_SIZE for step, _ in run.get("charts/cost", [])})
+        for epoch in epochs:
+            cost = per_batch(run, "charts/cost", epoch)
+            drift = per_batch(run, "diagnostics/bn_drift", epoch)
+            positive = per_batch(run, "diagnostics/positive_advantages", epoch)
+            grad = per_batch(run, "losses/grad_norm", epoch)
+            scale, skips = per_batch(run, "charts/loss_scale", epoch), per_batch(run, "charts/scaler_skips", epoch)
+            before = per_batch(run, "charts/scaler_skips", epoch - 1)
+            skipped = (skips[-1] - (before[-1] if before else 0)) if skips else None
+            replaced = per_epoch(run, "baseline/updated", epoch)
+            baseline = per_epoch(run, "baseline/baseline_cost", epoch)
+            lines.append(
+                f"| {label} | {epoch} | {len(cost)} | {fmt(per_epoch(run, 'val/cost', epoch), '.3f')} | "
+                f"{fmt(baseline, '.3f')}{'' if replaced is None else (' (yes)' if replaced else ' (no)')} | "
+                f"{statistics.mean(cost):.2f} / {max(cost):.2f} / {statistics.mean(cost[-20:]):.2f} | "
+                f"{statistics.mean(drift):.3f} / {max(drift):.3f} | {100 * statistics.mean(positive):.1f}% | "
+                f"{fmt(per_epoch(run, 'diagnostics/saturated_logits', epoch), '.3f')} | "
+                f"{statistics.mean(g for g in grad if math.isfinite(g)):.1f} | "
+                + (f"{scale[-1]:.0f} ({skipped:.0f})" if scale and scale[-1] != 1 else "fp32")
+                + " |"
+            )
+    os.makedirs(os.path.join(HERE, "paper_size"), exist_ok=True)
+    with open(os.path.join(HERE, "paper_size", "epochs.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib is not installed: no curves.png", file=sys.stderr)
+        return
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for name, label in RUNS.items():
+        run = runs[name]
+        if run is None:
+            continue
+        batches = lambda tag: [(step / EPOCH_SIZE, v) for step, v in run.get(tag, [])]  # noqa: E731 (epochs, value)
+        top.plot(*zip(*batches("charts/cost")), linewidth=0.8, label=label)
+        bottom.plot(*zip(*batches("diagnostics/bn_drift")), linewidth=0.8, label=label)
+    top.set_ylabel("sampled training cost")
+    top.set_ylim(8, 50)
+    top.legend(fontsize=8)
+    bottom.set_ylabel("batch-norm drift (running std)")
+    bottom.set_xlabel("epoch (391 batches each; the warm-up is epoch 0)")
+    top.set_title("REINFORCE, tsp100, the paper's model, batch and epoch size (seed 42)")
+    fig.tight_layout()
+    fig.savefig(os.path.join(HERE, "paper_size", "curves.png"), dpi=120)
+    print("wrote results/tsp100_collapse/paper_size/curves.png")
+
+
+if __name__ == "__main__":
+    main()
