@@ -366,14 +366,8 @@ def test_best_solutions_are_the_best_of_their_mode(tmp_path):
 
 def test_passes_shrink_with_n_above_100_nodes():
     per_pass = solve_module.instances_per_pass
-    assert [per_pass(256, "greedy", n, 0, 1) for n in (20, 100, 101, 200, 500, 1000)] == [
-        1024,
-        1024,
-        512,
-        512,
-        204,
-        102,
-    ]
+    sizes = (20, 100, 101, 200, 500, 1000)
+    assert [per_pass(256, "greedy", n, 0, 1) for n in sizes] == [1024, 1024, 512, 512, 204, 102]
     assert per_pass(256, "aug", 50, 0, 1) == 128 and per_pass(256, "aug", 500, 0, 1) == 25
     assert per_pass(256, "sample", 5000, 0, 1280) == 1  # never none
 
