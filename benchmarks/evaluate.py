@@ -19,7 +19,9 @@ the published mean over the full 10K set (Kool et al. 2019, Table 1: Concorde fo
 marked approximate when fewer than 10,000 instances are scored). With --files, each instance's cost is
 in the file's units and convention (TSPLIB's rounded EUC_2D), its gap against the optimum of
 `--optima` (data/optima.json: the published optima of the stored instances, data/README.md), and the
-mean gap is the mean of the instances' gaps. Bad input is one line and exit status 2.
+mean gap is the mean of the instances' gaps. A --json row also gives the instances per pass (fewer
+above 100 nodes: benchmarks.solve.instances_per_pass) and the peak memory (`peak_memory_mib`); a file
+row gives each mode's seconds. Bad input is one line and exit status 2.
 """
 
 import argparse
