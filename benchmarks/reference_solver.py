@@ -22,7 +22,7 @@ import time
 import numpy as np
 import torch
 
-from common import ArgumentParser, check_tours, kool_dataset, make_env, tour_cost
+from common import ArgumentParser, check_tours, kool_dataset, make_env, tour_cost, write_atomic
 
 ELKAI_SCALE = 1e6  # elkai works on integer distances
 
@@ -94,9 +94,7 @@ def main():
         cache["costs"].append(tour_cost(env, instance, actions).item())
         if (index + 1) % 50 == 0 or index + 1 == opts.size:
             os.makedirs(os.path.dirname(opts.out) or ".", exist_ok=True)
-            with open(opts.out + ".tmp", "w") as f:  # then renamed: an interrupted write leaves the old cache whole
-                json.dump(cache, f)
-            os.replace(opts.out + ".tmp", opts.out)
+            write_atomic(opts.out, lambda f: json.dump(cache, f), "w")  # an interrupted write keeps the old cache
             print(
                 f"{index + 1}/{opts.size}: mean {np.mean(cache['costs']):.4f} ({time.time() - start:.0f}s)", flush=True
             )

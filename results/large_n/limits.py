@@ -18,7 +18,6 @@ Run it on a quiet machine; rows go to results/large_n/limits.jsonl.
 
 import json
 import os
-import resource
 import subprocess
 import sys
 import time
@@ -27,6 +26,7 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)
+from benchmarks.evaluate import peak_memory_mib  # noqa: E402
 from common import generate, load_policy, make_env  # noqa: E402
 
 CHECKPOINT = os.path.join(ROOT, "checkpoints", "tsp50", "best.pt")
@@ -36,10 +36,6 @@ SIZES = {"greedy": [100, 200, 500, 1000, 2000], "reinforce": [100, 200, 500, 100
 PAPER_BATCH = 256
 
 
-def rss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**10  # Linux: KiB
-
-
 def measure(kind: str, n: int) -> dict:
     """One pass of `kind` at n nodes in this process: seconds and the memory the pass added."""
     torch.manual_seed(0)
@@ -47,7 +43,7 @@ def measure(kind: str, n: int) -> dict:
     env, batch = make_env(f"tsp{n}"), INSTANCES[kind]
     instance = generate(env, batch, "cpu", torch.Generator().manual_seed(n))
     heads = 8  # the paper's AM, as every shipped checkpoint
-    before = rss_mib()
+    before = peak_memory_mib(torch.device("cpu"))
     start = time.perf_counter()
     if kind == "greedy":
         with torch.inference_mode():
@@ -68,7 +64,7 @@ def measure(kind: str, n: int) -> dict:
         "n": n,
         "instances": batch,
         "seconds_per_instance": seconds / batch,
-        "peak_added_mib": rss_mib() - before,
+        "peak_added_mib": peak_memory_mib(torch.device("cpu")) - before,
         "baseline_mib": before,
         "attention_scores_one_layer_mib": attention_mib,
     }
