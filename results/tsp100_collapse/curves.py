@@ -7,8 +7,10 @@ Per run and epoch: batches logged, greedy validation cost (10,000 of Kool's vali
 frozen baseline's greedy cost and whether the baseline was replaced, the sampled training cost (mean,
 max, mean of the last 20 batches), the batch-norm drift (mean and max: the running mean against the
 batch's own, in running standard deviations), the share of positive advantages, the saturated logits
-(|tanh| > 0.99, measured at the epoch's end), the gradient norm (mean over the finite ones: a step the GradScaler skips has an infinite one) and, under fp16, the loss scale at the
-epoch's end and the steps the GradScaler skipped in the epoch.
+(|tanh| > 0.99, measured at the epoch's end), the gradient norm before clipping (mean over the finite
+ones: a step the GradScaler skips has an infinite one), the update norm (the norm of the parameter
+change, mean over the steps taken) and, under fp16, the loss scale at the epoch's end and the steps the
+GradScaler skipped in the epoch. The figure: sampled cost, batch-norm drift and gradient norm per batch.
 """
 
 import glob
@@ -57,8 +59,8 @@ def fmt(value, spec):
 def main():
     lines = [
         "| run | epoch | batches | val cost | baseline (replaced) | sampled cost: mean / max / last 20 | "
-        "BN drift: mean / max | positive adv. | saturated logits | grad norm | loss scale (skips) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "BN drift: mean / max | positive adv. | saturated logits | grad norm | update norm | loss scale (skips) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     runs = {name: load(name) for name in RUNS}
     for name, label in RUNS.items():
@@ -71,6 +73,7 @@ def main():
             drift = per_batch(run, "diagnostics/bn_drift", epoch)
             positive = per_batch(run, "diagnostics/positive_advantages", epoch)
             grad = per_batch(run, "losses/grad_norm", epoch)
+            update = [u for u in per_batch(run, "charts/update_norm", epoch) if u > 0]  # 0: a skipped step
             scale, skips = per_batch(run, "charts/loss_scale", epoch), per_batch(run, "charts/scaler_skips", epoch)
             before = per_batch(run, "charts/scaler_skips", epoch - 1)
             skipped = (skips[-1] - (before[-1] if before else 0)) if skips else None
@@ -82,7 +85,7 @@ def main():
                 f"{statistics.mean(cost):.2f} / {max(cost):.2f} / {statistics.mean(cost[-20:]):.2f} | "
                 f"{statistics.mean(drift):.3f} / {max(drift):.3f} | {100 * statistics.mean(positive):.1f}% | "
                 f"{fmt(per_epoch(run, 'diagnostics/saturated_logits', epoch), '.3f')} | "
-                f"{statistics.mean(g for g in grad if math.isfinite(g)):.1f} | "
+                f"{statistics.mean(g for g in grad if math.isfinite(g)):.1f} | {statistics.mean(update):.4f} | "
                 + (f"{scale[-1]:.0f} ({skipped:.0f})" if scale and scale[-1] != 1 else "fp32")
                 + " |"
             )
@@ -98,18 +101,22 @@ def main():
     except ImportError:
         print("matplotlib is not installed: no curves.png", file=sys.stderr)
         return
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    fig, (top, middle, bottom) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     for name, label in RUNS.items():
         run = runs[name]
         if run is None:
             continue
         batches = lambda tag: [(step / EPOCH_SIZE, v) for step, v in run.get(tag, [])]  # noqa: E731 (epochs, value)
         top.plot(*zip(*batches("charts/cost")), linewidth=0.8, label=label)
-        bottom.plot(*zip(*batches("diagnostics/bn_drift")), linewidth=0.8, label=label)
+        middle.plot(*zip(*batches("diagnostics/bn_drift")), linewidth=0.8, label=label)
+        finite = [(x, g) for x, g in batches("losses/grad_norm") if math.isfinite(g)]
+        bottom.plot(*zip(*finite), linewidth=0.6, label=label)
     top.set_ylabel("sampled training cost")
     top.set_ylim(8, 50)
     top.legend(fontsize=8)
-    bottom.set_ylabel("batch-norm drift (running std)")
+    middle.set_ylabel("batch-norm drift (running std)")
+    bottom.set_ylabel("gradient norm (before the clip at 1)")
+    bottom.set_yscale("log")
     bottom.set_xlabel("epoch (391 batches each; the warm-up is epoch 0)")
     top.set_title("REINFORCE, tsp100, the paper's model, batch and epoch size (seed 42)")
     fig.tight_layout()

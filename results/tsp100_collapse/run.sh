@@ -4,7 +4,8 @@
 #   (a) rl4co_fp16: --rl4co (eval mode after epoch 0) in fp16 (CPU autocast with a GradScaler), the
 #       closest we come to the paper's run on a CPU;
 #   (b) textbook_fp32: the textbook algorithm in fp32.
-# Each run starts, or resumes from its last.pt (SIGTERM saves one mid-epoch). Hours on 2 cores:
+# Each run starts, or resumes from its last.pt (SIGTERM saves one mid-epoch); a finished run (its
+# result.json exists) is left as it is. Hours on 2 cores:
 #   nice -n 10 bash results/tsp100_collapse/run.sh rl4co_fp16 &   nice -n 10 bash results/tsp100_collapse/run.sh textbook_fp32 &
 # Then: python -m benchmarks.compare_runs results/tsp100_collapse/runs/*/tsp100__* --labels "rl4co fp16" "textbook fp32" \
 #         --out results/tsp100_collapse/paper_size
@@ -17,6 +18,9 @@ case $name in
   *) echo "unknown run $name: expected rl4co_fp16 or textbook_fp32" >&2; exit 2 ;;
 esac
 root=results/tsp100_collapse/runs/$name
+for done in "$root"/tsp100__*/result.json; do
+  if [ -f "$done" ]; then echo "$name has finished: $done (its best.pt is committed)"; exit 0; fi
+done
 existing=$(for d in "$root"/tsp100__*/; do [ -f "$d/last.pt" ] && echo "$d"; done 2>/dev/null | head -1 || true)
 # A fresh clone has run (a)'s log but not its last.pt (29 MB): it continues from the committed state at
 # the end of epoch 0 (a resumed CPU run repeats the same batches, given the same thread count).
