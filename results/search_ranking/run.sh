@@ -1,25 +1,40 @@
 #!/usr/bin/env bash
 # The ranking under search (issue 23, item 2). The CPU grid's epoch-matched runs (5 algorithms x
-# tsp20/cvrp20 x seeds 42 and 123: 3 layers, 5 epochs of 5,120 instances; about 45 minutes on 2 cores),
-# then each run's best.pt on the first 1,000 of Kool's test set under greedy, x8 augmentation, beam 16,
-# x8 augmentation x beam 16 and sampling (128 and 1,280 samples), with gaps to the per-instance
-# references of results/reference/. Each run's modes go to <run>/search.jsonl (benchmarks.evaluate
-# --json); a finished run and a finished evaluation are skipped, so the script resumes.
-#   bash results/search_ranking/run.sh   # then: python results/search_ranking/table.py
+# tsp20/cvrp20 x seeds 42 and 123: 3 layers, 5 epochs of 5,120 instances; about 30 minutes on 2 cores),
+# then each run's best.pt on the first 1,000 of Kool's test set under greedy, multi-start (POMO's own
+# inference: every node as a start), x8 augmentation (alone and with multi-start), beam 16, x8
+# augmentation x beam 16 and sampling (128 and 1,280 samples), with gaps to the per-instance references
+# of results/reference/. Each run's evaluations go to <run>/search_<part>.jsonl (benchmarks.evaluate
+# --json), one file per part, written whole or not at all. The cheap parts go first for every run and
+# sampling 1,280 (80% of the evaluation time) last; a finished run or part is skipped, so the script
+# resumes where it stopped.
+#   bash results/search_ranking/run.sh          # then: python results/search_ranking/table.py
+#   bash results/search_ranking/run.sh tsp20    # one env's 10 runs only (tsp20 or cvrp20)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-root=results/search_ranking/runs  # ignored by git (runs/): commit the search.jsonl files with git add -f
-python -m benchmarks.grid --scale cpu --only table=epoch-matched --root "$root"
-for best in "$root"/*/*/best.pt; do
-  run=$(dirname "$best")
-  out=$run/search.jsonl
-  if [ -f "$out" ]; then continue; fi
-  env=$(basename "$(dirname "$run")" | cut -d_ -f1)
-  common=(--test-size 1000 --reference "results/reference/${env}_test.json" --json)
-  {
-    python -m benchmarks.evaluate "$best" --modes greedy aug beam aug_beam --beam-width 16 "${common[@]}"
-    python -m benchmarks.evaluate "$best" --modes sample --num-samples 128 "${common[@]}"
-    python -m benchmarks.evaluate "$best" --modes sample --num-samples 1280 "${common[@]}"
-  } > "$out.tmp"
-  mv "$out.tmp" "$out"
+root=results/search_ranking/runs  # ignored by git (runs/): commit the search_*.jsonl files with git add -f
+only=${1:-}
+case $only in
+  "" | tsp20 | cvrp20) ;;
+  *) echo "unknown env $only: expected tsp20, cvrp20 or nothing (both)" >&2; exit 2 ;;
+esac
+python -m benchmarks.grid --scale cpu --only table=epoch-matched ${only:+env=$only} --root "$root"
+for part in decode sample128 sample1280; do
+  case $part in
+    decode) modes=(--modes greedy multistart aug aug_multistart beam aug_beam --beam-width 16) ;;
+    sample128) modes=(--modes sample --num-samples 128) ;;
+    sample1280) modes=(--modes sample --num-samples 1280) ;;
+  esac
+  for best in "$root"/${only:-*}__*/*/best.pt; do
+    run=$(dirname "$best")
+    out=$run/search_$part.jsonl
+    if [ -f "$out" ]; then continue; fi
+    # a run that is still training (another grid process holds it) has a best.pt that is not yet its last
+    if [ ! -f "$run/result.json" ]; then echo "$run: still training, not evaluated" >&2; continue; fi
+    env=$(basename "$(dirname "$run")" | cut -d_ -f1)
+    echo "$run: $part" >&2
+    python -m benchmarks.evaluate "$best" "${modes[@]}" --test-size 1000 \
+      --reference "results/reference/${env}_test.json" --json > "$out.tmp"
+    mv "$out.tmp" "$out"
+  done
 done

@@ -16,7 +16,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ALGOS = ["grpo", "p3o", "ppo", "pomo", "reinforce"]
 COLUMNS = [  # (label, mode, trajectories per instance or None)
     ("greedy", "greedy", None),
+    ("multi-start", "multistart", None),
     ("x8 aug", "aug", None),
+    ("x8 aug x multi-start", "aug_multistart", None),
     ("sample 128", "sample", 128),
     ("sample 1280", "sample", 1280),
     ("beam 16", "beam", None),
@@ -27,7 +29,7 @@ COLUMNS = [  # (label, mode, trajectories per instance or None)
 def load(env):
     """{(algo, column label): [(mean cost, gap %) per seed]}"""
     cells = {}
-    for path in sorted(glob.glob(os.path.join(HERE, "runs", f"{env}__*", "*", "search.jsonl"))):
+    for path in sorted(glob.glob(os.path.join(HERE, "runs", f"{env}__*", "*", "search_*.jsonl"))):
         algo = os.path.basename(os.path.dirname(os.path.dirname(path))).split("__")[1]
         rows = [json.loads(line) for line in open(path) if line.strip()]
         for label, mode, trajectories in COLUMNS:
@@ -61,9 +63,15 @@ for env in ("tsp20", "cvrp20"):
             gap = statistics.mean(g for _, g in values)
             out.append(f"{statistics.mean(costs):.4f} ± {std:.4f} ({gap:.2f}%; #{ranks[algo, label]})")
         print(f"| {algo} | " + " | ".join(out) + " |")
-    orders = {label: tuple(sorted((a for a in ALGOS if (a, label) in ranks), key=lambda a: ranks[a, label]))
-              for label, _, _ in COLUMNS}  # fmt: skip
-    changed = [label for label in orders if orders[label] != orders["greedy"]]
-    print(f"\nGreedy order: {' < '.join(orders['greedy'])}. " + (
-        f"Other orders under: {', '.join(changed)}." if changed else "The same order in every column."))  # fmt: skip
+    seeds = max(len(v) for v in cells.values())
+    complete = [label for label, _, _ in COLUMNS if all(len(cells.get((a, label), ())) == seeds for a in ALGOS)]
+    orders = {label: tuple(sorted(ALGOS, key=lambda a: ranks[a, label])) for label in complete}
+    if "greedy" in orders:
+        changed = [label for label in orders if orders[label] != orders["greedy"]]
+        print(f"\nGreedy order: {' < '.join(orders['greedy'])}. " + (
+            "Other orders: " + "; ".join(f"{label}: {' < '.join(orders[label])}" for label in changed) + "."
+            if changed else "The same order in every complete column."))  # fmt: skip
+    missing = [label for label, _, _ in COLUMNS if label not in complete]
+    if missing:
+        print(f"\nNot every algorithm has {seeds} seeds yet under: {', '.join(missing)} (ranks there are provisional).")
     print()
