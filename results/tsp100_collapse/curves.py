@@ -7,9 +7,9 @@ Per run and epoch: batches logged, greedy validation cost (10,000 of Kool's vali
 frozen baseline's greedy cost and whether the baseline was replaced, the sampled training cost (mean,
 max, mean of the last 20 batches), the batch-norm drift (mean and max: the running mean against the
 batch's own, in running standard deviations), the share of positive advantages, the saturated logits
-(|tanh| > 0.99, measured at the epoch's end), the gradient norm before clipping (mean over the finite
-ones: a step the GradScaler skips has an infinite one), the update norm (the norm of the parameter
-change, mean over the steps taken) and, under fp16, the loss scale at the epoch's end and the steps the
+(|tanh| > 0.99, measured at the epoch's end), the gradient norm before clipping (median and max over the
+finite ones: a step the GradScaler skips has an infinite one), the update norm (the norm of the
+parameter change, median over the steps taken) and, under fp16, the loss scale at the epoch's end and the steps the
 GradScaler skipped in the epoch. The figure: sampled cost, batch-norm drift and gradient norm per batch.
 """
 
@@ -22,14 +22,16 @@ import sys
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-RUNS = {
-    "rl4co_fp16": "(a) --rl4co, fp16",
-    "textbook_fp32": "(b) textbook, fp32",
-    "ablate_train_mode_fp16": "(a) from epoch 0, train mode",
-    "ablate_eval_mode_fp32": "(a) from epoch 0, fp32",
-    "ablate_blend_baseline": "(a) from epoch 0, --bl-warmup-epochs 2",
+EPOCH_SIZE, QUARTER_EPOCH_SIZE = 100_000, 25_600  # training instances per epoch
+RUNS = {  # run folder: (label, instances per epoch); the quarter-size reruns are in the table, not the figure
+    "rl4co_fp16": ("(a) --rl4co, fp16", EPOCH_SIZE),
+    "textbook_fp32": ("(b) textbook, fp32", EPOCH_SIZE),
+    "ablate_train_mode_fp16": ("(a) from epoch 0, train mode", EPOCH_SIZE),
+    "ablate_eval_mode_fp32": ("(a) from epoch 0, fp32", EPOCH_SIZE),
+    "ablate_blend_baseline": ("(a) from epoch 0, --bl-warmup-epochs 2", EPOCH_SIZE),
+    "quarter_rl4co": ("quarter size, --rl4co, fp32", QUARTER_EPOCH_SIZE),
+    "quarter_textbook": ("quarter size, textbook, fp32", QUARTER_EPOCH_SIZE),
 }
-EPOCH_SIZE, BATCH = 100_000, 256
 
 
 def load(name):
@@ -41,9 +43,9 @@ def load(name):
     return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
 
 
-def per_batch(run, tag, epoch):
+def per_batch(run, tag, epoch, epoch_size):
     """The values of a per-batch tag in one epoch (step = training instances seen at the batch's end)."""
-    return [v for step, v in run.get(tag, []) if (step - 1) // EPOCH_SIZE == epoch]
+    return [v for step, v in run.get(tag, []) if (step - 1) // epoch_size == epoch]
 
 
 def per_epoch(run, tag, epoch):
@@ -59,23 +61,27 @@ def fmt(value, spec):
 def main():
     lines = [
         "| run | epoch | batches | val cost | baseline (replaced) | sampled cost: mean / max / last 20 | "
-        "BN drift: mean / max | positive adv. | saturated logits | grad norm | update norm | loss scale (skips) |",
+        "BN drift: mean / max | positive adv. | saturated logits | grad norm: median / max | update norm: median | "
+        "loss scale (skips) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     runs = {name: load(name) for name in RUNS}
-    for name, label in RUNS.items():
+    for name, (label, epoch_size) in RUNS.items():
         run = runs[name]
         if run is None:
             continue
-        epochs = sorted({(step - 1) // EPOCH_SIZE for step, _ in run.get("charts/cost", [])})
+        epochs = sorted({(step - 1) // epoch_size for step, _ in run.get("charts/cost", [])})
         for epoch in epochs:
-            cost = per_batch(run, "charts/cost", epoch)
-            drift = per_batch(run, "diagnostics/bn_drift", epoch)
-            positive = per_batch(run, "diagnostics/positive_advantages", epoch)
-            grad = per_batch(run, "losses/grad_norm", epoch)
-            update = [u for u in per_batch(run, "charts/update_norm", epoch) if u > 0]  # 0: a skipped step
-            scale, skips = per_batch(run, "charts/loss_scale", epoch), per_batch(run, "charts/scaler_skips", epoch)
-            before = per_batch(run, "charts/scaler_skips", epoch - 1)
+            cost = per_batch(run, "charts/cost", epoch, epoch_size)
+            drift = per_batch(run, "diagnostics/bn_drift", epoch, epoch_size)
+            positive = per_batch(run, "diagnostics/positive_advantages", epoch, epoch_size)
+            finite = [g for g in per_batch(run, "losses/grad_norm", epoch, epoch_size) if math.isfinite(g)]
+            update = [u for u in per_batch(run, "charts/update_norm", epoch, epoch_size) if u > 0]  # 0: a skipped step
+            scale, skips = (
+                per_batch(run, "charts/loss_scale", epoch, epoch_size),
+                per_batch(run, "charts/scaler_skips", epoch, epoch_size),
+            )
+            before = per_batch(run, "charts/scaler_skips", epoch - 1, epoch_size)
             skipped = (skips[-1] - (before[-1] if before else 0)) if skips else None
             replaced = per_epoch(run, "baseline/updated", epoch)
             baseline = per_epoch(run, "baseline/baseline_cost", epoch)
@@ -85,7 +91,7 @@ def main():
                 f"{statistics.mean(cost):.2f} / {max(cost):.2f} / {statistics.mean(cost[-20:]):.2f} | "
                 f"{statistics.mean(drift):.3f} / {max(drift):.3f} | {100 * statistics.mean(positive):.1f}% | "
                 f"{fmt(per_epoch(run, 'diagnostics/saturated_logits', epoch), '.3f')} | "
-                f"{statistics.mean(g for g in grad if math.isfinite(g)):.1f} | {statistics.mean(update):.4f} | "
+                f"{statistics.median(finite):.1f} / {max(finite):.1f} | {statistics.median(update):.4f} | "
                 + (f"{scale[-1]:.0f} ({skipped:.0f})" if scale and scale[-1] != 1 else "fp32")
                 + " |"
             )
@@ -102,9 +108,9 @@ def main():
         print("matplotlib is not installed: no curves.png", file=sys.stderr)
         return
     fig, (top, middle, bottom) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    for name, label in RUNS.items():
+    for name, (label, epoch_size) in RUNS.items():
         run = runs[name]
-        if run is None:
+        if run is None or epoch_size != EPOCH_SIZE:
             continue
         batches = lambda tag: [(step / EPOCH_SIZE, v) for step, v in run.get(tag, [])]  # noqa: E731 (epochs, value)
         top.plot(*zip(*batches("charts/cost")), linewidth=0.8, label=label)
