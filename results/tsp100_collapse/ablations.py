@@ -13,12 +13,8 @@ the batch's own, in running standard deviations), the fp16 loss scale and the up
 GradScaler skipped the step).
 """
 
-import glob
-import os
+from curves import EPOCH_SIZE, load  # the sibling script's loader of these run folders
 
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-HERE = os.path.dirname(os.path.abspath(__file__))
 RUNS = {
     "rl4co_fp16": "--rl4co, fp16 (the run)",
     "ablate_train_mode_fp16": "train mode (--no-rl4co-eval-mode)",
@@ -33,23 +29,19 @@ TAGS = [
     ("charts/loss_scale", "loss scale", "{:.0f}"),
     ("charts/update_norm", "update norm", "{:.4f}"),
 ]
-EPOCH_SIZE, BATCH = 100_000, 256  # the paper's epoch: 390 batches of 256 and one of 160
+BATCH = 256  # the paper's epoch: 390 batches of 256 and one of 160
 BATCHES_PER_EPOCH = -(-EPOCH_SIZE // BATCH)  # 391
 
 
 def scalars(name):
-    paths = glob.glob(os.path.join(HERE, "runs", name, "tsp100__reinforce__42__*"))
-    if not paths:
+    run = load(name)
+    if run is None:
         return None
-    events = EventAccumulator(paths[0])
-    events.Reload()
-    tags = set(events.Tags()["scalars"])
     out = {}  # (epoch, batch) -> {tag: value}; step = training instances seen by the batch's end
     for tag, _, _ in TAGS:
-        if tag in tags:
-            for e in events.Scalars(tag):
-                epoch, within = divmod(e.step - 1, EPOCH_SIZE)
-                out.setdefault((epoch, within // BATCH), {})[tag] = e.value
+        for step, value in run.get(tag, []):
+            epoch, within = divmod(step - 1, EPOCH_SIZE)
+            out.setdefault((epoch, within // BATCH), {})[tag] = value
     return out
 
 

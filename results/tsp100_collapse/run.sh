@@ -7,8 +7,7 @@
 # Each run starts, or resumes from its last.pt (SIGTERM saves one mid-epoch); a finished run (its
 # result.json exists) is left as it is. Hours on 2 cores:
 #   nice -n 10 bash results/tsp100_collapse/run.sh rl4co_fp16 &   nice -n 10 bash results/tsp100_collapse/run.sh textbook_fp32 &
-# Then: python -m benchmarks.compare_runs results/tsp100_collapse/runs/*/tsp100__* --labels "rl4co fp16" "textbook fp32" \
-#         --out results/tsp100_collapse/paper_size
+# Then: python results/tsp100_collapse/curves.py   # the per-epoch table and the figure, from the committed logs
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 name=${1:?which run: rl4co_fp16 or textbook_fp32}
