@@ -24,9 +24,11 @@ length (lower is better); the scripts define reward = -cost where they need one.
 
 import argparse
 import fcntl
+import hashlib
 import json
 import math
 import os
+import platform
 import random
 import re
 import shutil
@@ -63,7 +65,7 @@ def cvrp_capacity(num_loc: int) -> float:
 class Env:
     name: str  # "tsp50", "cvrp100"
     problem: str  # "tsp" or "cvrp"
-    num_loc: int  # TSP: cities; CVRP: customers (the depot comes on top)
+    num_loc: Optional[int]  # TSP: cities; CVRP: customers (the depot on top); None: a loaded TSP policy's unknown size
     capacity: Optional[float] = None  # CVRP only
 
     @property
@@ -214,8 +216,8 @@ def capacity_slack(demand: torch.Tensor) -> float:
     """How far above 1 a route's load (demands divided by the capacity) may read and still be feasible.
     Each float32 demand d/Q is rounded once (relative error <= 2^-24) and `used` adds them up in
     float64, so a route that fills the vehicle exactly reads at most 1 + 2^-24; float64 demands, at
-    most n x 2^-53. The slack sits just above that: an overload of more than 1.2e-7 of the capacity
-    (float64 demands: 1.5e-11) is infeasible, whatever the capacity's size in the file's units."""
+    most n x 2^-53. The slack sits just above that: an overload of more than 2^-23 ~ 1.2e-7 of the
+    capacity (float64 demands: 2^-36 ~ 1.5e-11) is infeasible, whatever the capacity's size in the file's units."""
     return 2.0**-36 if demand.dtype == torch.float64 else 2.0**-23
 
 
@@ -309,10 +311,10 @@ def check_tours(env: Env, instance: dict, actions: torch.Tensor) -> None:
         over = load.amax(-1) > 1.0 + capacity_slack(demand)  # (B, M)
         if over.any():
             b, m = [int(i) for i in over.nonzero()[0]]
+            # In units of the capacity, as the demands are: env.capacity is the policy's, not a file's.
             raise ValueError(
                 f"{env.name}: invalid solution (instance {b}, trajectory {m}): a route "
-                f"delivers {float(load[b, m].max()) * env.capacity:g} units, "
-                f"more than the capacity {env.capacity:g}"
+                f"delivers {float(load[b, m].max()):.6g} times the capacity: more than 1"
             )
 
 
@@ -396,7 +398,7 @@ class Cache(NamedTuple):
     last_context: torch.Tensor  # (B, n, D) each node's share of the step query as the current node
     glimpse_key: torch.Tensor  # (B, H, D/H, n) transposed, times 1/sqrt(D/H)
     glimpse_val: torch.Tensor  # (B, H, n, D/H)
-    logit_key: torch.Tensor  # (B, n, D) float32, times 1/sqrt(D)
+    logit_key: torch.Tensor  # (B, n, D) float32, times 1/sqrt(D) (unscaled under AttentionModel.fp16_logits)
     row_offset: torch.Tensor  # (B, 1) long, b * n: where instance b's rows start in a flattened (B*n, D) table
 
     def detach(self) -> "Cache":
@@ -482,6 +484,66 @@ class Encoder(nn.Module):
         return x
 
 
+def fp16_round(x: torch.Tensor) -> torch.Tensor:
+    """x rounded to float16 and back: an fp16 tensor of autocast, emulated at float32 speed on any device.
+    Its gradient is the identity in float32 (a straight-through rounding), not an fp16 cast's backward: that
+    would round the gradient to fp16 without the loss scale RL4CO's fp16 run multiplies it by, and flush
+    gradients below fp16's 6e-8 to zero."""
+    return x + (x.half().float() - x).detach()  # forward: exactly the rounded value (Sterbenz: x - r is exact)
+
+
+def rl4co_fp16_logits(product: torch.Tensor, dim: int, clip: float) -> torch.Tensor:
+    """The tanh-clipped pointer logits as RL4CO 0.7.0 computes them under CUDA fp16 autocast, from the
+    float32 product glimpse @ logit_key^T (unscaled). PointerAttention's bmm outputs fp16, and the
+    division by sqrt(D), then process_logits' tanh and x clip run in fp16, each computed in float32 and
+    rounded as CUDA's fp16 kernels do; its log-softmax is on autocast's float32 list (CPU autocast keeps
+    it in fp16: not the reference). Near 1 fp16 resolves tanh only to 2^-11, so every logit whose
+    pre-clip value exceeds ~4.51 becomes exactly +clip. Backward: each op's derivative at RL4CO's rounded
+    values, so tanh's is 1 - t^2 of the rounded t, exactly 0 where t rounded to 1 (as fp16 tanh's backward
+    gives); the gradients stay float32 (RL4CO's are fp16 at its loss scale: a 2^-11 rounding not emulated)."""
+    pre_clip = fp16_round(fp16_round(product) / math.sqrt(dim))
+    tanh = pre_clip.detach().tanh().half().float()  # the fp16 tanh's value
+    tanh = tanh + (1 - tanh * tanh) * (pre_clip - pre_clip.detach())  # forward: tanh; derivative: 1 - tanh^2
+    return fp16_round(clip * tanh)
+
+
+class LogitStats:
+    """Counts over the feasible pointer logits of the training passes (grad enabled: the scoring pass,
+    not sampling or evaluation) at the steps with a choice (two or more feasible nodes: not a forced
+    step, nor a finished CVRP trajectory waiting at the depot), logged per batch:
+    diagnostics/saturated_positive (share of those logits that are +tanh_clipping in fp16, i.e. exactly
+    +10 under --rl4co-fp16-logits, >= 9.9961 in float32), diagnostics/saturated_ties (share of those steps
+    with two or more nodes there: the policy then chooses among them almost uniformly) and
+    diagnostics/nonfinite_logits (a count of non-finite pre-tanh values of feasible nodes: under the flag,
+    fp16 overflows of the product, which tanh turns into +-10)."""
+
+    def __init__(self):
+        self.counts = None
+
+    def record(self, pre_tanh, logits, feasible, clip: float) -> None:
+        choice = feasible & (feasible.sum(-1, keepdim=True) >= 2)  # (B, M, n)
+        top = (logits.detach().half() == clip) & choice  # (B, M, n)
+        counts = torch.stack(
+            [
+                top.sum(),
+                choice.sum(),
+                (top.sum(-1) >= 2).sum(),  # steps with a tie at the top
+                choice.any(-1).sum(),  # steps with a choice
+                (~pre_tanh.detach().isfinite() & feasible).sum(),
+            ]
+        )
+        self.counts = counts if self.counts is None else self.counts + counts  # no GPU sync until log()
+
+    def log(self, writer, step: int) -> None:
+        if self.counts is None:
+            return
+        top, feasible, tied, steps, nonfinite = self.counts.tolist()
+        writer.add_scalar("diagnostics/saturated_positive", top / max(feasible, 1), step)
+        writer.add_scalar("diagnostics/saturated_ties", tied / max(steps, 1), step)
+        writer.add_scalar("diagnostics/nonfinite_logits", nonfinite, step)
+        self.counts = None
+
+
 class AttentionModel(nn.Module):
     """Kool et al.'s AM: the encoder, then a glimpse decoder with tanh clipping."""
 
@@ -495,10 +557,14 @@ class AttentionModel(nn.Module):
         normalization="batch",
         tanh_clipping=10.0,
         graph_context=True,
+        fp16_logits=False,
     ):
         super().__init__()
         # graph_context=False leaves the graph embedding out of the step query (RL4CO's POMO).
         self.env, self.n_heads, self.tanh_clipping, self.graph_context = env, n_heads, tanh_clipping, graph_context
+        # fp16_logits (--rl4co-fp16-logits): round the pointer logits as RL4CO's fp16 run computes them (`logits`).
+        # logit_stats: a LogitStats that counts the training passes' saturated logits, or None.
+        self.fp16_logits, self.logit_stats = fp16_logits, None
         self.encoder = Encoder(env, embed_dim, n_layers, n_heads, ff_hidden, normalization)
         if env.problem == "tsp":
             # Stands in for (first, last) node embeddings at the first step.
@@ -536,7 +602,8 @@ class AttentionModel(nn.Module):
             last_context,
             (split_heads(glimpse_key).transpose(2, 3) / math.sqrt(head_dim)).contiguous(),  # (B, H, D/H, n)
             split_heads(glimpse_val).contiguous(),  # (B, H, n, D/H)
-            logit_key.float() / math.sqrt(dim),  # (B, n, D) float32, see logits()
+            # (B, n, D) float32, see logits(); unscaled under fp16_logits, which divides after the product as RL4CO does
+            logit_key.float() if self.fp16_logits else logit_key.float() / math.sqrt(dim),
             torch.arange(0, batch * n, n, device=x.device)[:, None],
         )  # (B, 1)
 
@@ -566,8 +633,15 @@ class AttentionModel(nn.Module):
         # tanh clipping and log-softmax are where fp16 loses the small probability differences
         # the policy gradient lives on.
         with torch.autocast(glimpse.device.type, enabled=False):
-            logits = torch.matmul(glimpse.float(), cache.logit_key.transpose(1, 2))  # (B, M, n)
-        return self.tanh_clipping * torch.tanh(logits) + mask
+            raw = torch.matmul(glimpse.float(), cache.logit_key.transpose(1, 2))  # (B, M, n)
+        if self.fp16_logits:  # RL4CO's fp16 rounding, on purpose (STYLE.md point 8's one exception)
+            logits = rl4co_fp16_logits(raw, dim, self.tanh_clipping)
+        else:
+            logits = self.tanh_clipping * torch.tanh(raw)
+        if self.logit_stats is not None and torch.is_grad_enabled():  # the training pass only
+            pre_tanh = raw.half() if self.fp16_logits else raw  # RL4CO's fp16 product can overflow
+            self.logit_stats.record(pre_tanh, logits, feasible, self.tanh_clipping)
+        return logits + mask
 
     def log_probs(self, cache: Cache, first, last, used, at_start, feasible, temperature=1.0, fused=False):
         """Log-probs over nodes at `temperature`, float32 (B, M, n); arguments as in `logits`."""
@@ -836,6 +910,31 @@ def bf16_matrix_units() -> bool:
     )
 
 
+def matmul_seconds(dtype: torch.dtype, size: int) -> float:
+    """The fastest of two size x size CPU matmuls in `dtype`, after one warm-up (kernel choice, caches)."""
+    a, b = torch.randn(size, size).to(dtype), torch.randn(size, size).to(dtype)
+    a @ b
+    times = []
+    for _ in range(2):
+        start = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - start)
+    return min(times)  # the least disturbed by other processes
+
+
+def bf16_emulation_note(size: int = 256) -> Optional[str]:
+    """None where the CPU multiplies bf16 in hardware; else the start line of a bf16 run: bf16 is emulated here,
+    and how much slower, measured now on this CPU (a constant would be another CPU's): 6 small matmuls, a
+    fraction of a second even emulated."""
+    if bf16_matrix_units():
+        return None
+    ratio = matmul_seconds(torch.bfloat16, size) / matmul_seconds(torch.float32, size)
+    return (
+        f"--dtype bf16: this CPU has no bf16 matrix units, so bf16 is emulated here: a {size}x{size} matmul takes "
+        f"{ratio:.3g}x as long as in fp32 (measured now); the run goes on"
+    )
+
+
 def check_writable_dir(path: str) -> None:
     """Create `path` if needed and prove it takes a file; ValueError naming it otherwise."""
     try:
@@ -913,6 +1012,8 @@ def parse_args(Args, script_file: str, keep: tuple = ()):
     if device.type == "cpu" and args.dtype == "auto" and rank == 0 and bf16_matrix_units():
         # Not a silent switch: bf16 is another function than fp32 (docs/performance.md), so auto stays fp32.
         print("--dtype auto is float32 on the CPU; this one has bf16 matrix units: --dtype bf16 may be faster here")
+    if device.type == "cpu" and amp_dtype == torch.bfloat16 and rank == 0 and (note := bf16_emulation_note()):
+        print(note)  # the run goes on: a user may want bf16's numerics, at any speed
     args.eval_batch_size = args.eval_batch_size or (1024 if device.type == "cuda" else 128)
     if not 0 <= args.seed < 2**32:  # numpy's seed range
         fail(f"--seed {args.seed} is invalid: expected an integer in 0..{2**32 - 1}")
@@ -921,6 +1022,8 @@ def parse_args(Args, script_file: str, keep: tuple = ()):
             import wandb  # noqa: F401 (optional: only --track needs it)
         except ImportError:
             fail("--track needs Weights & Biases, which is not installed: pip install wandb (or leave out --track)")
+    if getattr(args, "rl4co_fp16_logits", False) and args.dtype == "bf16":
+        fail("--rl4co-fp16-logits is invalid with --dtype bf16: it emulates RL4CO's fp16 run (use fp32, fp16 or auto)")
     check_args(args, POSITIVE_INT_ARGS, lambda v: v >= 1, "an integer >= 1")
     for name in ("val_size", "test_size"):
         if getattr(args, name) > 10_000:
@@ -1093,8 +1196,13 @@ def stop_requested(received: list) -> bool:
 
 
 def build_policy(env: Env, args, **kwargs) -> AttentionModel:
-    """The AM of the run's size (args.embed_dim, n_layers, n_heads, normalization); kwargs go to it."""
-    return AttentionModel(env, args.embed_dim, args.n_layers, args.n_heads, normalization=args.normalization, **kwargs)
+    """The AM of the run's size (args.embed_dim, n_layers, n_heads, normalization, rl4co_fp16_logits, which
+    a run's args may lack); kwargs go to it. The policy counts its training logits (`LogitStats`)."""
+    fp16 = getattr(args, "rl4co_fp16_logits", False)
+    size = (args.embed_dim, args.n_layers, args.n_heads)
+    policy = AttentionModel(env, *size, normalization=args.normalization, fp16_logits=fp16, **kwargs)
+    policy.logit_stats = LogitStats()
+    return policy
 
 
 @dataclass
@@ -1195,24 +1303,51 @@ def set_rng_state(state: dict, generator: torch.Generator, reseed: int) -> list:
     torch.set_rng_state(state["torch"])
     reseeded = [] if set_generator_state(generator, state["generator"], reseed) else ["the instance generator"]
     if torch.cuda.is_available():
-        if len(state["cuda"]) == torch.cuda.device_count():
-            torch.cuda.set_rng_state_all(state["cuda"])
-        else:  # saved on the CPU, or with another number of GPUs visible
+        # Each GPU here with a saved state gets it back (saved with 8 visible, resumed with 1: cuda:0's), the
+        # rest are seeded; said only where the run had CUDA states (one saved without CUDA never drew from it).
+        saved, here = state["cuda"], torch.cuda.device_count()
+        if len(saved) < here:
             torch.cuda.manual_seed_all(reseed + 1)
-            reseeded.append(f"the CUDA generators (saved {len(state['cuda'])}, here {torch.cuda.device_count()})")
+        for index, cuda_state in enumerate(saved[:here]):
+            torch.cuda.set_rng_state(cuda_state, index)
+        if 0 < len(saved) < here:
+            reseeded.append(
+                f"the CUDA generators of cuda:{len(saved)}..cuda:{here - 1} (saved {len(saved)}, here {here})"
+            )
     return reseeded
 
 
 def resume_seed(run: "Run") -> int:
     """The seed of a resumed run's random states that cannot move to this machine: from the run's
-    seed and where it stands (epoch, batch), so the same resume draws the same numbers."""
+    seed and where it stands (epoch, batch), so the same resume draws the same numbers. A hash, not a
+    linear mix (which sends two positions to one seed) nor Python's hash() (which differs by process)."""
     loop = run.resumed["loop"]
-    return (run.resumed["args"]["seed"] * 1_000_003 + loop["epoch"] * 10_007 + loop["batch"]) % 2**63
+    position = f"{run.resumed['args']['seed']} {loop['epoch']} {loop['batch']}".encode()
+    return int.from_bytes(hashlib.blake2b(position, digest_size=8).digest(), "little") % 2**63
 
 
 def hardware(run: "Run") -> dict:
     """Where a run trains, saved in last.pt: a resume elsewhere says what changed."""
     return {"device": run.device.type, "precision": run.precision, "world": run.world}
+
+
+def machine_info(device=None, cpuinfo: str = "/proc/cpuinfo") -> dict:
+    """What a measurement ran on, in each row the tools write and in result.json: the CPU model (Linux's
+    /proc/cpuinfo "model name", else platform's name for it), the GPU's name where `device` is CUDA (else
+    None), the torch version, torch's threads and the logical CPUs."""
+    try:
+        with open(cpuinfo) as f:
+            models = [line.partition(":")[2].strip() for line in f if line.startswith("model name")]
+    except OSError:  # not Linux
+        models = []
+    device = None if device is None else torch.device(device)
+    return {
+        "cpu": next(iter(models), "") or platform.processor() or platform.machine() or "unknown",
+        "gpu": torch.cuda.get_device_name(device) if device is not None and device.type == "cuda" else None,
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "cpu_count": os.cpu_count(),
+    }
 
 
 LOCK_FILE = "run.lock"
@@ -1575,16 +1710,38 @@ def from_kool(model: dict, path: str) -> dict:
     """A checkpoint of Kool et al.'s code (`epoch-99.pt` of wouterkool/attention-learn-to-route, known by
     its keys) as one of ours: {"model": our state dict, "args": ...}. The architecture is the same;
     their attention keeps per-head weights, W_query/W_key/W_val (H, D, D/H) and W_out (H, D/H, D),
-    where ours has one (3D, D) qkv linear and one (D, D) output linear. The size in the env name
-    comes from the args.json beside the file (the AM itself works at any size)."""
+    where ours has one (3D, D) qkv linear and one (D, D) output linear. The problem and the training
+    size come from the args.json beside the file (their run's options), never from a guess. Without it a
+    TSP-shaped model (the only one of theirs with a placeholder) loads with its size unknown: env "tsp",
+    num_loc None (the AM works at any size; a tool that needs a size asks for it). A CVRP-shaped one is
+    refused: their OP and SDVRP models have the same keys and shapes (prizes would be read as demands).
+    A ValueError names the file."""
     heads, dim, _ = model["embedder.layers.0.0.module.W_query"].shape
     layers = 1 + max(int(key.split(".")[2]) for key in model if key.startswith("embedder.layers."))
-    problem = "cvrp" if "init_embed_depot.weight" in model else "tsp"
-    try:
-        with open(os.path.join(os.path.dirname(path), "args.json")) as f:
-            size = int(json.load(f)["graph_size"])
-    except (OSError, ValueError, KeyError):
-        size = 100
+    options = os.path.join(os.path.dirname(path), "args.json")
+    if os.path.exists(options):
+        try:
+            with open(options) as f:
+                kool_args = json.load(f)
+            problem = kool_args["problem"]
+            size = kool_args["graph_size"] if problem == "cvrp" else kool_args.get("graph_size")  # CVRP: the capacity
+            size = None if size is None else int(size)
+        except (OSError, ValueError, KeyError, TypeError) as error:  # JSONDecodeError is a ValueError
+            raise ValueError(
+                f"{options}: cannot read it ({type(error).__name__}: {error}); expected Kool et al.'s run options "
+                "with 'problem' and 'graph_size'"
+            ) from None
+        if problem not in ("tsp", "cvrp"):
+            raise ValueError(
+                f"{path}: a model of Kool et al.'s for problem {problem!r} (its args.json): expected tsp or cvrp"
+            )
+    elif "init_embed_depot.weight" in model:
+        raise ValueError(
+            f"{path}: a CVRP-shaped model of Kool et al.'s without its args.json, which names its problem (their OP "
+            "and SDVRP models have the same weights): put the args.json of its run beside it"
+        )
+    else:
+        problem, size = "tsp", None
     ours = {"placeholder": model["W_placeholder"]} if problem == "tsp" else {}
     renames = {"init_embed": "encoder.init_embed", "init_embed_depot": "encoder.depot_embed"}
     renames.update({"project_node_embeddings": "project_nodes", "project_fixed_context": "project_graph"})
@@ -1606,7 +1763,8 @@ def from_kool(model: dict, path: str) -> dict:
         for j in ("0", "2"):
             for leaf in ("weight", "bias"):
                 ours[f"{mine}.ff.{j}.{leaf}"] = model[f"{theirs}.2.module.{j}.{leaf}"]
-    args = {"env": f"{problem}{size}", "embed_dim": dim, "n_layers": layers, "n_heads": heads}
+    env = problem if size is None else f"{problem}{size}"  # "tsp": a TSP policy of unknown training size
+    args = {"env": env, "embed_dim": dim, "n_layers": layers, "n_heads": heads}
     return {"model": ours, "args": {**args, "normalization": "batch", "source": f"Kool et al.'s {path}"}}
 
 
@@ -1634,7 +1792,9 @@ def load_policy(path: str, device="cpu") -> AttentionModel:
     if isinstance(checkpoint, dict) and "embedder.layers.0.0.module.W_query" in checkpoint.get("model", {}):
         try:
             checkpoint = from_kool(checkpoint["model"], path)
-        except (KeyError, ValueError, RuntimeError) as error:
+        except (KeyError, RuntimeError, ValueError) as error:
+            if isinstance(error, ValueError) and str(error).startswith(os.path.dirname(path) or path):
+                raise  # from_kool's own: it names the file (or its args.json) and what is missing
             raise ValueError(
                 f"{path}: looks like Kool et al.'s checkpoint but does not map onto the AM ({error})"
             ) from None
@@ -1644,7 +1804,8 @@ def load_policy(path: str, device="cpu") -> AttentionModel:
     args = checkpoint["args"]
     try:
         policy = AttentionModel(
-            make_env(args["env"]),
+            # "tsp": Kool et al.'s TSP model without its args.json, its training size unknown (None)
+            Env("tsp", "tsp", None) if args["env"] == "tsp" else make_env(args["env"]),
             args["embed_dim"],
             args["n_layers"],
             args["n_heads"],
@@ -1675,6 +1836,7 @@ def finish_run(run: Run, args, loop: LoopState, writer: SummaryWriter, best: dic
         "scaler_skips": loop.scaler_skips,
         "instances": loop.instances,
         "wall_time_s": wall_time,
+        "machine": machine_info(run.device),
         "args": asdict(args),
     }
     path = os.path.join(run.path, "result.json")

@@ -102,6 +102,9 @@ class Args:
     """the entity (team) of the wandb project"""
     rl4co: bool = False
     """run the paper's RL4CO configuration where it differs from the textbook algorithm (docs/rl4co.md)"""
+    rl4co_fp16_logits: bool = False
+    """round the pointer logits, tanh and x10 to fp16 as RL4CO's fp16 run does (log-softmax fp32), at fp32
+    speed on any device; not implied by --rl4co; refused with --dtype bf16"""
 
     # Algorithm specific arguments
     update_epochs: int = 2
@@ -311,6 +314,7 @@ if __name__ == "__main__":
             for key in ("approx_kl", "clipfrac"):  # the batch's first update, before any step: the batch-norm effect
                 writer.add_scalar(f"losses/first_{key}", stats[key][0].float().item(), loop.instances)
             writer.add_scalar("losses/advantage_std", advantage.std().item(), loop.instances)
+            policy.logit_stats.log(writer, loop.instances)  # diagnostics/saturated_positive, _ties, nonfinite_logits
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)
             progress.update(batch_idx + 1, loop.epoch_costs[-1])  # a line every 30 s or tenth of the epoch

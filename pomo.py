@@ -95,6 +95,9 @@ class Args:
     """the entity (team) of the wandb project"""
     rl4co: bool = False
     """run the paper's RL4CO configuration where it differs from the textbook algorithm (docs/rl4co.md)"""
+    rl4co_fp16_logits: bool = False
+    """round the pointer logits, tanh and x10 to fp16 as RL4CO's fp16 run does (log-softmax fp32), at fp32
+    speed on any device; not implied by --rl4co; refused with --dtype bf16"""
 
     # Algorithm specific arguments
     num_starts: int = 4
@@ -231,6 +234,7 @@ if __name__ == "__main__":
             writer.add_scalar(
                 "losses/entropy", mean_over_decisions(scored.entropy, scored.decisions).item(), loop.instances
             )
+            policy.logit_stats.log(writer, loop.instances)  # diagnostics/saturated_positive, _ties, nonfinite_logits
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)
             progress.update(batch_idx + 1, loop.epoch_costs[-1])  # a line every 30 s or tenth of the epoch

@@ -44,7 +44,7 @@ from common import tour_cost
 from common import backward_and_clip, build_policy, check_args, finish_run, install_stop_handlers, load_best
 from common import lock_run_folder, minibatch_count, open_writer, parse_args, restore, save_best, save_last, stop_run
 from common import Progress, apply_rl4co, log_step_size, set_lr_and_weight_decay, shard
-from common import stop_requested, update_is_finite, weights_snapshot
+from common import instances_to, stop_requested, update_is_finite, weights_snapshot
 
 
 @dataclass
@@ -109,6 +109,9 @@ class Args:
     """the entity (team) of the wandb project"""
     rl4co: bool = False
     """run the paper's RL4CO configuration where it differs from the textbook algorithm (docs/rl4co.md)"""
+    rl4co_fp16_logits: bool = False
+    """round the pointer logits, tanh and x10 to fp16 as RL4CO's fp16 run does (log-softmax fp32), at fp32
+    speed on any device; not implied by --rl4co; refused with --dtype bf16"""
 
     # Algorithm specific arguments
     update_epochs: int = 2
@@ -124,7 +127,8 @@ class Args:
     critic_hidden: int = 512
     """hidden units of the critic's value head"""
     reuse_train_set: bool = False
-    """reproduce RL4CO: draw one set of train_size instances and train on it every epoch (on with --rl4co)"""
+    """reproduce RL4CO: draw one set of train_size instances and train on it every epoch (on with --rl4co);
+    drawn on the CPU from the seed, so the same set on any device"""
     rl4co_full_batch_rollout: bool = False
     """reproduce RL4CO: one sampling pass over the whole batch, the old log-likelihoods from it (on with --rl4co)"""
     rl4co_minibatch_advantage: bool = False
@@ -248,8 +252,11 @@ if __name__ == "__main__":
     # fp16 needs loss scaling against gradient underflow; bf16 and fp32 do not.
     scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
     autocast = lambda: torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None)  # noqa: E731
-    # RL4CO's fixed training set, drawn before a resume restores the generator (same set again).
-    train_set = generate(env, args.train_size, device, generator) if args.reuse_train_set else None
+    # RL4CO's fixed training set: drawn on the CPU from the seed, then moved, so that it is one set on any
+    # device and after a resume on another (a CUDA generator's stream is not the CPU's for the same seed).
+    if args.reuse_train_set:
+        train_set = generate(env, args.train_size, "cpu", torch.Generator().manual_seed(args.seed))
+        train_set = instances_to(train_set, device)
     # A resumed run takes the weights, the optimizer, every random state and the loop state from last.pt.
     loop = restore(run, generator, optimizer, scaler, model=policy, critic=critic)
     writer = open_writer(run, args, loop)
@@ -372,6 +379,7 @@ if __name__ == "__main__":
             for key in ("approx_kl", "clipfrac"):  # the batch's first update, before any step: the batch-norm effect
                 writer.add_scalar(f"losses/first_{key}", stats[key][0].float().item(), loop.instances)
             writer.add_scalar("losses/advantage_std", advantage.std().item(), loop.instances)
+            policy.logit_stats.log(writer, loop.instances)  # diagnostics/saturated_positive, _ties, nonfinite_logits
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)
             progress.update(batch_idx + 1, loop.epoch_costs[-1])  # a line every 30 s or tenth of the epoch

@@ -21,7 +21,8 @@ in the file's units and convention (TSPLIB's rounded EUC_2D), its gap against th
 `--optima` (data/optima.json: the published optima of the stored instances, data/README.md), and the
 mean gap is the mean of the instances' gaps. A --json row also gives the instances per pass (fewer
 above 100 nodes: benchmarks.solve.instances_per_pass) and the peak memory (`peak_memory_mib`); a file
-row gives each mode's seconds. Bad input is one line and exit status 2.
+row gives each mode's seconds; every row names its machine (`common.machine_info`: cpu, gpu, torch, threads,
+cpu_count). Bad input is one line and exit status 2.
 """
 
 import argparse
@@ -58,6 +59,7 @@ from common import (
     instances_to,
     kool_dataset,
     load_policy,
+    machine_info,
     make_env,
     resolve_device,
 )
@@ -155,6 +157,7 @@ def evaluate_files(parser, policy, opts) -> None:
                 "costs": {m: costs[m][i] for m in opts.modes},
                 "gaps_percent": gaps,
                 "seconds": {m: seconds[m][i] for m in opts.modes},
+                **machine_info(opts.device),
             }
         )
     known = [r for r in rows if r["optimum"]]  # the mean gap is over the instances with a known optimum
@@ -162,7 +165,8 @@ def evaluate_files(parser, policy, opts) -> None:
     if opts.json:
         for row in rows:
             print(json.dumps(row))
-        print(json.dumps({"mean_gap_percent": mean_gap, "instances": len(rows), "with_optimum": len(known)}))
+        summary = {"mean_gap_percent": mean_gap, "instances": len(rows), "with_optimum": len(known)}
+        print(json.dumps({**summary, **machine_info(opts.device)}))
         return
     print(f"{opts.checkpoint} ({policy.env.name} policy): cost (gap to the published optimum)")
     print("| instance | nodes | optimum | " + " | ".join(opts.modes) + " |\n|---|---|---|" + "---|" * len(opts.modes))
@@ -202,7 +206,11 @@ def read_reference(parser, path: str, size: int, env_name: str) -> torch.Tensor:
 def main():
     parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("checkpoint", help="best.pt (or last.pt) of any of the five scripts")
-    parser.add_argument("--env", help="Kool's test set of this env (same problem, any size); default: the checkpoint's")
+    parser.add_argument(
+        "--env",
+        help="Kool's test set of this env (same problem, any size); default: the checkpoint's (needed where it does not "
+        "say its size: Kool et al.'s model without its args.json)",
+    )
     parser.add_argument("--test-size", type=int, default=10_000, help="the first K of the 10K test instances")
     parser.add_argument("--files", nargs="+", help="instance files (.tsp, .vrp, .pkl, .npz) instead of Kool's set")
     parser.add_argument("--optima", help="with --files: JSON of optima by instance name (default: data/optima.json)")
@@ -230,6 +238,11 @@ def main():
         parser.error(str(error))
     if opts.files:
         return evaluate_files(parser, policy, opts)
+    if env.num_loc is None:  # Kool et al.'s TSP model without its args.json: the test set is not ours to guess
+        parser.error(
+            f"--env is needed: {opts.checkpoint} does not say the size it was trained on (no args.json beside it); "
+            "name the test set, for example --env tsp20"
+        )
     if env.problem != policy.env.problem:
         parser.error(f"--env {env.name} is not a {policy.env.problem.upper()} env: the checkpoint is {policy.env.name}")
     if not 1 <= opts.test_size <= 10_000:
@@ -271,6 +284,7 @@ def main():
                 "instances_per_s": opts.test_size / seconds,
                 "instances_per_pass": batch_size,
                 "peak_memory_mib": peak_memory_mib(opts.device),
+                **machine_info(opts.device),
             }
         )
     if opts.json:

@@ -30,7 +30,7 @@ import time
 import torch
 
 from benchmarks.throughput import UPDATES_PER_BATCH, run_with_timeout, time_script, training_rates
-from common import ArgumentParser, write_atomic
+from common import ArgumentParser, machine_info, write_atomic
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -114,7 +114,7 @@ def main():
     report = {
         "machine": {
             "device": name,
-            "torch": torch.__version__,
+            **machine_info(device),  # cpu, gpu, torch, threads, cpu_count
             "cuda": torch.version.cuda,
             "dtype": opts.dtype,
             "batch_size": opts.batch_size,

@@ -16,8 +16,8 @@ origin and divided by its larger side, one factor for both axes (an isometry up 
 order of tour lengths is unchanged). The policy was trained on points spread over the whole square:
 a set in [0, 0.01]^2 left as it is would get random-quality tours. `rescale=False` passes the
 coordinates as they are. Demands are divided by the capacity in float64, so the policy's feasibility
-mask is exact to 1e-11 of the capacity, and `check_routes` re-checks every route exactly in the
-file's own units. The formats:
+mask is exact to its float64 slack, 2^-36 ~ 1.5e-11 of the capacity (common.capacity_slack), and
+`check_routes` re-checks every route exactly in the file's own units. The formats:
 - Kool's pickle: TSP, a list of instances, each a list of [x, y]; CVRP, a list of tuples
   (depot [x, y], customers [[x, y], ...], demands [d, ...], capacity). Also a list of dicts with
   Kool's in-memory keys ("loc" or "locs"; CVRP also "depot", "demand" and "capacity", which when
@@ -249,11 +249,53 @@ def _from_arrays(path: str, data: dict) -> list:
 
 SECTIONS = ("NODE_COORD_SECTION", "DEMAND_SECTION", "DEPOT_SECTION")
 DISTANCES = ("EUC_2D", "CEIL_2D")
+# Header keys read here (TSPLIB's own, and OPTIMAL, a note some copies carry; VEHICLES and NODE_COORD_TYPE only
+# with values that change nothing, checked after the loop). Every other
+# key is refused: DISTANCE / SERVICE_TIME / a binding VEHICLES are constraints the policy cannot keep,
+# and a key this reader does not know may be one too; a constraint dropped in silence is a wrong answer.
+INERT_KEYS = ("NAME", "COMMENT", "TYPE", "DIMENSION", "EDGE_WEIGHT_TYPE", "CAPACITY", "DISPLAY_DATA_TYPE",
+              "EDGE_WEIGHT_FORMAT", "EDGE_DATA_FORMAT", "NODE_COORD_TYPE", "VEHICLES", "OPTIMAL")  # fmt: skip
+CONSTRAINT_KEYS = {
+    "DISTANCE": "a route-length limit (CVRPLIB's distance-constrained sets, CMT6-10, 13, 14)",
+    "SERVICE_TIME": "a time at each customer, counted against the route-length limit",
+}
+
+
+def check_header(path: str, header: dict, line_of: dict, problem: str, dimension: int) -> None:
+    """InstanceError naming a header key that makes the file another problem than plain TSP/CVRP: the first
+    unknown or constraint key in file order, then a NODE_COORD_TYPE or VEHICLES value that changes the problem."""
+    for key, value in header.items():
+        where = f"{path}:{line_of[key]}"
+        if key in CONSTRAINT_KEYS:
+            raise InstanceError(
+                f"{where}: {key} : {value} is not supported: {CONSTRAINT_KEYS[key]}; the policy solves plain "
+                f"{problem.upper()} and its routes could break it"
+            )
+        if key not in INERT_KEYS:
+            raise InstanceError(
+                f"{where}: header key {key} is not known here and may be a constraint the policy cannot keep: "
+                f"known are {', '.join(INERT_KEYS)} (delete the line if it is only a note)"
+            )
+    if header.get("NODE_COORD_TYPE", "TWOD_COORDS").upper() != "TWOD_COORDS":
+        where = f"{path}:{line_of['NODE_COORD_TYPE']}"
+        raise InstanceError(
+            f"{where}: NODE_COORD_TYPE {header['NODE_COORD_TYPE']} is not supported: expected TWOD_COORDS"
+        )
+    if "VEHICLES" in header:
+        # Every route serves a customer, so a fleet of one vehicle per customer can never bind; a smaller
+        # one can, and the policy opens as many routes as the capacity needs without counting them.
+        needed = dimension - 1 if problem == "cvrp" else 1
+        vehicles = header["VEHICLES"]
+        if not (vehicles.isdigit() and int(vehicles) >= needed):
+            raise InstanceError(
+                f"{path}:{line_of['VEHICLES']}: VEHICLES {vehicles} is not supported: a fleet limit the policy does "
+                f"not count routes against (a fleet of at least {needed}, one per customer, cannot bind and is read)"
+            )
 
 
 def read_tsplib(path: str) -> list:
     """One TSPLIB .tsp (TYPE TSP) or CVRPLIB .vrp (TYPE CVRP) instance."""
-    header, rows, section = {}, {name: [] for name in SECTIONS}, None
+    header, line_of, rows, section = {}, {}, {name: [] for name in SECTIONS}, None
     with open(path, encoding="utf-8-sig", errors="replace") as f:  # -sig: a byte-order mark is not a line
         lines = f.read().splitlines()
     for number, raw in enumerate(lines, 1):
@@ -268,7 +310,7 @@ def read_tsplib(path: str) -> list:
                 raise InstanceError(f"{where}: section {first} is not supported: expected one of {', '.join(SECTIONS)}")
             section = first
         elif ":" in line and key.replace("_", "").isalpha():  # KEY : VALUE, or KEY: VALUE
-            header[key.upper()], section = line.split(":", 1)[1].strip(), None
+            header[key.upper()], line_of[key.upper()], section = line.split(":", 1)[1].strip(), number, None
         elif section is None:
             raise InstanceError(f"{where}: expected a KEY : VALUE line or a *_SECTION, got {raw!r}")
         else:
@@ -295,6 +337,7 @@ def read_tsplib(path: str) -> list:
         dimension = int(header["DIMENSION"])
     except (KeyError, ValueError):
         raise InstanceError(f"{path}: DIMENSION {header.get('DIMENSION')!r} is invalid: expected an integer") from None
+    check_header(path, header, line_of, kind.lower(), dimension)
     nodes = rows["NODE_COORD_SECTION"]
     if len(nodes) != dimension:
         raise InstanceError(f"{path}: DIMENSION is {dimension} but NODE_COORD_SECTION has {len(nodes)} nodes")
@@ -348,7 +391,8 @@ def unit_square(coords: np.ndarray) -> np.ndarray:
 def to_batch(instances: list, device="cpu", rescale: bool = True) -> dict:
     """Instances of one problem and one size -> the policy's batch dict: coordinates in float32 (each
     instance in the unit square by its own bounding box; as they are with rescale=False), demands
-    divided by the capacity in float64 (exact to 1e-16 of it, for the feasibility mask)."""
+    divided by the capacity in float64 (the feasibility mask is then exact to its float64 slack, 2^-36 ~
+    1.5e-11 of the capacity: common.capacity_slack)."""
     sizes = {len(inst.coords) for inst in instances}
     if len(sizes) != 1:
         raise ValueError(f"to_batch needs instances of one size, got sizes {sorted(sizes)}: group them first")
@@ -374,11 +418,17 @@ def file_cost(inst: FileInstance, actions):
     """Cost in the file's units of a solution given as row indices: a TSP tour (closed), or a CVRP
     action sequence (0 = back to the depot; routes start and end at the depot). An int where the
     file's convention is integral (EUC_2D, CEIL_2D), else a float."""
+    cost = float(file_costs(inst, actions))
+    return int(cost) if inst.distance in DISTANCES else cost
+
+
+def file_costs(inst: FileInstance, actions) -> np.ndarray:
+    """`file_cost` of every solution in actions (..., T) at once, float64 (...)."""
     rows = np.asarray(actions, dtype=int)
     if inst.problem == "cvrp":
-        rows = np.concatenate([[0], rows, [0]])
-    cost = float(edge_lengths(inst, rows, np.roll(rows, -1)).sum())
-    return int(cost) if inst.distance in DISTANCES else cost
+        depot = np.zeros((*rows.shape[:-1], 1), dtype=int)
+        rows = np.concatenate([depot, rows, depot], axis=-1)  # (..., T + 2): from and back to the depot
+    return edge_lengths(inst, rows, np.roll(rows, -1, axis=-1)).sum(-1)
 
 
 def format_cost(cost) -> str:

@@ -17,7 +17,7 @@ import time
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from common import ArgumentParser, AttentionModel, generate, make_env, tour_cost
+from common import ArgumentParser, AttentionModel, generate, machine_info, make_env, tour_cost
 
 
 def batch_step(policy, frozen, env, instance, amp_dtype):
@@ -62,7 +62,10 @@ def main():
             times[f"matmul {name}"].append((time.perf_counter() - start) / 20)
     median = {key: statistics.median(values[1:]) for key, values in times.items()}
     matmul_flops = 2 * rows * 128 * 512
-    print(f"{env.name}, batch {opts.batch_size}, torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(
+        f"{env.name}, batch {opts.batch_size}, on {machine_info()['cpu']}, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads"
+    )
     print(f"  REINFORCE batch: {flops / 1e9:.1f} GFLOP counted (matmuls and attention)")
     for name in ("fp32", "bf16"):
         peak = matmul_flops / median[f"matmul {name}"] / 1e9

@@ -11,12 +11,16 @@ Modes, as in benchmarks/evaluate.py: `greedy` (one trajectory), `multistart` (gr
 starts, the best; N = every node by default), `aug` (greedy on the 8 dihedral transforms, the best),
 `aug_multistart` (both), `sample` (the best of S samples at temperature 1), `beam` (the cheapest of
 the K beams of a beam search, `--beam-width`, benchmarks/beam.py), `aug_beam` (beam search on the 8
-transforms). Each instance goes into
+transforms). Width 1 is greedy (aug_beam: aug), exactly; a wider beam keeps the K most likely partial
+tours, not the cheapest, so on some instances it ends above greedy's cost (the greedy prefix can fall
+out of the K). Each instance goes into
 the unit square by its own bounding box, one factor for both axes (benchmarks/instances.py;
 `--no-rescale`: as they are); every solution is checked, CVRP routes again exactly in the file's
 units against its capacity (an overloaded route is refused, exit 2, never printed), then its cost
 is computed in the file's own units and convention (TSPLIB's rounded EUC_2D where the file says so:
-an integer). The output (--out, JSON) has per instance: its file and name, the tour (TSP: node ids
+an integer); of a mode's candidates the one kept is the cheapest by that cost, the one reported. The
+output (--out, JSON) holds the checkpoint, the mode (the beam modes: and `beam_width`), the machine
+(`common.machine_info`: what the seconds were measured on) and per instance: its file and name, the tour (TSP: node ids
 of the file) or routes (CVRP: lists of the file's customer ids), the cost, the seconds it took (the
 batch's time divided by its instances) and the scaling the policy saw (policy coordinates = (file
 coordinates - offset) x factor). `--write-solutions DIR` also writes one TSPLIB `.tour` or CVRPLIB
@@ -25,6 +29,16 @@ route, the depot as a square, the cost and the gap where `data/optima.json` know
 beside it, the optimal tour or solution where one is stored next to the file (`<name>.opt.tour`,
 `<name>.sol`); it needs matplotlib (optional: without it, --plot is one line and exit 2). Bad input
 is one line and exit status 2, before any solving.
+
+A .tsp/.vrp file that is another problem is refused that way: other sections, types or distances,
+several depots, and header keys that add a constraint the policy cannot keep: DISTANCE and
+SERVICE_TIME (a route-length limit, as in CVRPLIB's CMT6-10, 13, 14), VEHICLES below one per customer
+(a fleet limit: routes are not counted), NODE_COORD_TYPE other than TWOD_COORDS. Keys that change
+nothing are read (NAME, COMMENT, TYPE, DIMENSION, EDGE_WEIGHT_TYPE, CAPACITY, DISPLAY_DATA_TYPE,
+EDGE_WEIGHT_FORMAT, EDGE_DATA_FORMAT, OPTIMAL). A key not in these lists is refused too, not warned
+about: the reader cannot tell a note from a constraint, and a dropped constraint would be a wrong
+answer with exit status 0 (its gap taken against another problem's optimum); delete the line if it is
+a note.
 """
 
 import argparse
@@ -37,12 +51,13 @@ import time
 from collections import defaultdict
 
 try:
-    from benchmarks.instances import InstanceError, bounding_box, check_routes, file_cost, format_cost
+    from benchmarks.instances import InstanceError, bounding_box, check_routes, file_cost, file_costs, format_cost
 except ModuleNotFoundError as missing:  # `python benchmarks/solve.py`: the repository root is not on the path
     if missing.name not in ("benchmarks", "common"):
         raise
     print("error: run this tool from the repository root as a module: python -m benchmarks.solve ...", file=sys.stderr)
     sys.exit(2)
+import numpy as np
 import torch
 
 from benchmarks.beam import beam_search
@@ -58,16 +73,20 @@ from benchmarks.instances import (
     write_tour,
 )
 from common import ArgumentParser, AttentionModel, Progress, check_tours, dihedral8, load_policy, resolve_device
-from common import tour_cost
+from common import machine_info, tour_cost
 
 MODES = ["greedy", "multistart", "aug", "aug_multistart", "sample", "beam", "aug_beam"]
 
 
 @torch.inference_mode()
-def best_solutions(policy: AttentionModel, instance: dict, mode: str, num_starts: int, num_samples: int, beam_width=16):
+def best_solutions(
+    policy: AttentionModel, instance: dict, mode: str, num_starts: int, num_samples: int, beam_width=16, files=None
+):
     """(actions (B, T), cost (B,)): the best solution per instance under `mode`, every one checked.
     num_starts: multi-start N (0: every node, for CVRP every customer); beam modes: the cheapest of
-    the beam_width beams (benchmarks/beam.py)."""
+    the beam_width beams (benchmarks/beam.py). Cheapest in the policy's units, or with files (the B
+    FileInstances of the batch) in each file's units and convention, the cost that solve reports
+    (float64, on the CPU): TSPLIB rounds each edge, which can order two tours unlike their lengths."""
     env, (batch, nodes) = policy.env, instance["locs"].shape[:2]
     num_starts = num_starts or nodes - (env.problem == "cvrp")
     copies = 8 if mode.startswith("aug") else 1
@@ -87,8 +106,11 @@ def best_solutions(policy: AttentionModel, instance: dict, mode: str, num_starts
     cost = cost.permute(1, 0, 2).reshape(batch, copies * num_traj)  # (B, copies * M)
     actions = out.actions.view(copies, batch, num_traj, steps).permute(1, 0, 2, 3)  # (B, copies, M, T)
     actions = actions.reshape(batch, copies * num_traj, steps)  # (B, copies * M, T)
+    if files is not None:
+        candidates = actions.cpu().numpy()  # (B, copies * M, T)
+        cost = torch.tensor(np.stack([file_costs(inst, c) for inst, c in zip(files, candidates)]))  # (B, copies * M)
     best = cost.argmin(dim=1)  # (B,)
-    return actions[torch.arange(batch), best], cost[torch.arange(batch), best]
+    return actions[torch.arange(batch), best.to(actions.device)], cost[torch.arange(batch), best]
 
 
 def trajectories_per_instance(mode: str, nodes: int, num_starts: int, num_samples: int, beam_width=16) -> int:
@@ -126,12 +148,14 @@ def solve_instances(
         groups[len(inst.coords)].append(index)
     results, done, progress = [None] * len(instances), 0, Progress(mode, len(instances), file=sys.stderr)
     for nodes, indices in groups.items():
-        per_pass = instances_per_pass(batch_size, mode, nodes, num_starts, num_samples, beam_width)
+        starts = num_starts or nodes - (instances[indices[0]].problem == "cvrp")  # every customer: the depot is none
+        per_pass = instances_per_pass(batch_size, mode, nodes, starts, num_samples, beam_width)
         for begin in range(0, len(indices), per_pass):
             chunk = indices[begin : begin + per_pass]
-            batch = to_batch([instances[i] for i in chunk], device, rescale)
+            files = [instances[i] for i in chunk]
+            batch = to_batch(files, device, rescale)
             start = time.perf_counter()
-            actions, _ = best_solutions(policy, batch, mode, num_starts, num_samples, beam_width)
+            actions, _ = best_solutions(policy, batch, mode, num_starts, num_samples, beam_width, files)
             seconds = (time.perf_counter() - start) / len(chunk)
             for i, row in zip(chunk, actions.cpu().tolist()):
                 inst = instances[i]
@@ -324,10 +348,13 @@ def main(argv=None):
             opts.batch_size,
             device,
             not opts.no_rescale,
+            opts.beam_width,
         )
     except InstanceError as error:  # an overloaded route in the file's units
         parser.error(str(error))
-    print(f"{opts.checkpoint} ({policy.env.name} policy), mode {opts.mode}:")
+    beam = {"beam_width": opts.beam_width} if opts.mode.endswith("beam") else {}  # the width only where it is used
+    width = f" (width {opts.beam_width})" if beam else ""
+    print(f"{opts.checkpoint} ({policy.env.name} policy), mode {opts.mode}{width}:")
     print("| instance | nodes | cost | seconds |\n|---|---|---|---|")
     for row in results[:50]:
         print(f"| {row['name']} | {row['nodes']} | {format_cost(row['cost'])} | {row['time_s']:.3f} |")
@@ -342,9 +369,10 @@ def main(argv=None):
         print(f"figure -> {opts.plot}")
     if opts.out:
         rows = [{key: value for key, value in row.items() if key != "rows"} for row in results]
+        written = {"checkpoint": opts.checkpoint, "mode": opts.mode, **beam, "machine": machine_info(device)}
         try:
             with open(opts.out, "w") as f:
-                json.dump({"checkpoint": opts.checkpoint, "mode": opts.mode, "instances": rows}, f, indent=1)
+                json.dump({**written, "instances": rows}, f, indent=1)
         except OSError as error:
             print(f"error: cannot write --out {opts.out}: {error.strerror}", file=sys.stderr)
             sys.exit(2)

@@ -13,7 +13,7 @@ import time
 
 import torch
 
-from common import ArgumentParser, AttentionModel, evaluate, generate, kool_dataset, make_env, tour_cost
+from common import ArgumentParser, AttentionModel, evaluate, generate, kool_dataset, machine_info, make_env, tour_cost
 
 
 def main():
@@ -54,8 +54,8 @@ def main():
             for key, value in zip(parts, [t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t5 - t0]):
                 parts[key].append(value)
     print(
-        f"{env.name}, batch {opts.batch_size}, {opts.n_layers} layers, torch {torch.__version__}, "
-        f"{torch.get_num_threads()} threads; median of {opts.repeats} batches:"
+        f"{env.name}, batch {opts.batch_size}, {opts.n_layers} layers, on {machine_info()['cpu']}, "
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads; median of {opts.repeats} batches:"
     )
     for key, values in parts.items():
         print(f"  {key:14s} {statistics.median(values):.3f} s")

@@ -31,7 +31,17 @@ import time
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from common import ArgumentParser, AttentionModel, evaluate, fail, generate, kool_dataset, make_env, resolve_device
+from common import (
+    ArgumentParser,
+    AttentionModel,
+    evaluate,
+    fail,
+    generate,
+    kool_dataset,
+    machine_info,
+    make_env,
+    resolve_device,
+)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 UPDATES_PER_BATCH = {"reinforce": 1, "pomo": 1, "grpo": 8, "p3o": 8, "ppo": 8}
@@ -192,8 +202,7 @@ def main():
         device, amp_dtype = resolved[dtype]
         return {
             "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
-            "torch": torch.__version__,
-            "threads": torch.get_num_threads(),
+            **machine_info(device),  # cpu, gpu, torch, threads, cpu_count
             "dtype": dtype,
             "precision": "float32" if amp_dtype is None else f"{str(amp_dtype).removeprefix('torch.')} autocast",
             "compile": opts.compile,

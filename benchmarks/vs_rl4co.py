@@ -2,10 +2,10 @@
 
 RL4CO is not a dependency of this project. In a separate environment:
 
-    python -m venv /tmp/rl4co_env --system-site-packages     # sees the torch==2.13.0 installed here
-    /tmp/rl4co_env/bin/pip install rl4co -c <(echo torch==2.13.0)
-    /tmp/rl4co_env/bin/python -m benchmarks.vs_rl4co --envs tsp50 cvrp50
-    /tmp/rl4co_env/bin/python -m benchmarks.vs_rl4co --envs tsp50 --dtypes fp32 bf16   # each precision side by side
+    python -m venv .rl4co_venv --system-site-packages      # sees the torch==2.13.0 installed here
+    .rl4co_venv/bin/pip install rl4co==0.7.0 -c <(echo torch==2.13.0)
+    .rl4co_venv/bin/python -m benchmarks.vs_rl4co --envs tsp50 cvrp50
+    .rl4co_venv/bin/python -m benchmarks.vs_rl4co --envs tsp50 --dtypes fp32 bf16   # each precision side by side
 
 Equal work: the same AM (6 layers, 8 heads, dim 128, feed-forward 512, batch norm, graph context),
 batch 256, the same precision (`--dtypes`: fp32 = RL4CO's "32-true", bf16 = our `--dtype bf16`
@@ -45,7 +45,7 @@ import time
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from common import ArgumentParser, AttentionModel, evaluate, generate, make_env
+from common import ArgumentParser, AttentionModel, evaluate, generate, machine_info, make_env
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PPO_EPOCHS, PPO_MINIBATCH_FRACTION = 2, 0.25  # both PPOs: K = 2 inner epochs over quarter-batch minibatches
@@ -338,7 +338,7 @@ def main():
         help="greedy evaluation batch sizes; none: skip the greedy comparison",
     )
     opts = parser.parse_args()
-    machine = {"torch": torch.__version__, "threads": torch.get_num_threads(), "batch_size": opts.batch_size}
+    machine = {**machine_info(), "batch_size": opts.batch_size}  # cpu, gpu (None), torch, threads, cpu_count
     for env_name in opts.envs:
         results = {}  # (algo, dtype) -> our median s/batch
         for algo in [*opts.algos, "grpo"] if opts.algos else []:
@@ -387,6 +387,7 @@ def main():
                         "our_reinforce_s_per_batch": round(results["reinforce", "fp32"], 3),
                         "encoder_fwd_bwd_s": round(encoder, 3),
                         "share_outside_encoder": round(1 - encoder / results["reinforce", "fp32"], 3),
+                        **machine,
                     }
                 ),
                 flush=True,

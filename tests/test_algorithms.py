@@ -345,6 +345,7 @@ def test_smoke_run(tmp_path, script, env):
     assert f"{UPDATES_PER_BATCH[script]} gradient update(s)/batch, {planned} planned in total" in stdout
     result, scalars, best, last = read_run(run_path)
     assert RESULT_KEYS <= set(result) and result["env"] == env and result["algorithm"] == script[:-3]
+    assert result["machine"] == common.machine_info("cpu")  # the run names the machine its wall time is from
     assert result["gradient_updates"] == planned == result["args"]["total_gradient_updates"]
     assert result["args"]["updates_per_batch"] == UPDATES_PER_BATCH[script]
     assert scalars["charts/gradient_updates"][-1][1] == planned and result["instances"] == 400

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+import common
 from benchmarks import evaluate as evaluate_module
 from benchmarks import solve as solve_module
 from benchmarks.instances import (
@@ -266,7 +267,9 @@ def test_solve_writes_solution_files_that_our_readers_read_back(tmp_path, env_na
     ckpt = save_checkpoint(tmp_path / "best.pt", env_name)
     paths = [os.path.join(DATA, f) for f in files]
     solve_module.main([ckpt, *paths, "--write-solutions", str(tmp_path / "sols"), "--out", str(tmp_path / "s.json")])
-    rows = json.loads((tmp_path / "s.json").read_text())["instances"]
+    written = json.loads((tmp_path / "s.json").read_text())
+    rows = written["instances"]
+    assert written["machine"] == common.machine_info("cpu")  # its per-instance seconds name their machine
     for path, row in zip(paths, rows):
         (inst,) = read_instances(path)
         if env_name == "tsp10":

@@ -10,6 +10,7 @@ import pytest
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
+import common
 from benchmarks import grid as grid_module
 from benchmarks import report as report_module
 from benchmarks.evaluate import best_costs, gap_percent
@@ -397,8 +398,56 @@ def test_roofline_and_precision_gap_tools_run(monkeypatch, capsys):
     roofline.main()
     out = capsys.readouterr().out
     assert "GFLOP counted" in out and "fp32: batch" in out and "bf16: batch" in out
+    machine = f"on {common.machine_info()['cpu']}, torch {torch.__version__}"  # what the numbers were measured on
+    assert f"tsp10, batch 8, {machine}, {torch.get_num_threads()} threads" in out
     ckpt = os.path.join(ROOT, "checkpoints", "kool", "tsp_20", "epoch-99.pt")
+    # on a CPU without bf16 units its default is fp16, not an emulated bf16
+    monkeypatch.setattr(common, "bf16_matrix_units", lambda: False)
+    monkeypatch.setattr(common, "matmul_seconds", lambda dtype, size: 0.01 if dtype == torch.float32 else 0.5)
     monkeypatch.setattr(sys, "argv", ["precision_gap", ckpt, "--instances", "16", "--samples", "2"])
     precision_gap.main()
-    out = capsys.readouterr().out
-    assert "bf16 sampler vs fp32 scorer, 32 trajectories: |delta log pi| mean" in out
+    (line,) = capsys.readouterr().out.splitlines()
+    assert "fp16 sampler vs fp32 scorer, 32 trajectories: |delta log pi| mean" in line and line.endswith(machine)
+    # bf16 named there: the run says it is emulated (a fake timing) and goes on
+    monkeypatch.setattr(sys, "argv", ["precision_gap", ckpt, "--instances", "16", "--samples", "2", "--dtype", "bf16"])
+    precision_gap.main()
+    first, line = capsys.readouterr().out.splitlines()
+    assert first.startswith("--dtype bf16: this CPU has no bf16 matrix units") and "takes 50x as long" in first
+    assert "bf16 sampler vs fp32 scorer, 32 trajectories: |delta log pi| mean" in line and line.endswith(machine)
+    # with bf16 units, the default is bf16
+    monkeypatch.setattr(common, "bf16_matrix_units", lambda: True)
+    monkeypatch.setattr(sys, "argv", ["precision_gap", ckpt, "--instances", "16", "--samples", "2"])
+    precision_gap.main()
+    (line,) = capsys.readouterr().out.splitlines()
+    assert "bf16 sampler vs fp32 scorer" in line
+
+
+def test_machine_info_names_the_cpu_from_proc_cpuinfo_or_platform(tmp_path, monkeypatch):
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC 7763 64-Core Processor\n")
+    info = common.machine_info(cpuinfo=str(cpuinfo))
+    assert info == {
+        "cpu": "AMD EPYC 7763 64-Core Processor",
+        "gpu": None,  # a CPU measurement
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "cpu_count": os.cpu_count(),
+    }
+    monkeypatch.setattr(common.platform, "processor", lambda: "arm")
+    cpuinfo.write_text("processor\t: 0\nCPU part\t: 0xd0c\n")  # an ARM cpuinfo has no model name
+    assert common.machine_info(cpuinfo=str(cpuinfo))["cpu"] == "arm"
+    assert common.machine_info(cpuinfo=str(tmp_path / "missing"))["cpu"] == "arm"  # macOS, Windows
+    monkeypatch.setattr(common.platform, "processor", lambda: "")
+    monkeypatch.setattr(common.platform, "machine", lambda: "")
+    assert common.machine_info(cpuinfo=str(tmp_path / "missing"))["cpu"] == "unknown"
+
+
+def test_throughput_rows_name_their_machine(monkeypatch, capsys):
+    from benchmarks import throughput
+
+    argv = "--eval-only --envs tsp10 --n-layers 1 --batch-size 8 --eval-size 16 --warmup 1 --device cpu"
+    monkeypatch.setattr(sys, "argv", ["throughput", *argv.split()])
+    throughput.main()
+    (row,) = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert row["env"] == "tsp10" and row["greedy_eval_instances_per_s"] > 0 and row["device"] == "cpu"
+    assert {key: row[key] for key in common.machine_info()} == common.machine_info()

@@ -180,8 +180,13 @@ def test_check_tours_rejects_broken_solutions():
     check_tours(env, inst, torch.tensor([[1, 2, 0, 3]]))
     with pytest.raises(ValueError, match=r"missed \[3\]"):
         check_tours(env, inst, torch.tensor([[1, 2, 0, 0]]))
-    with pytest.raises(ValueError, match="23 units, more than the capacity 20"):
+    with pytest.raises(ValueError, match=r"a route delivers 1.15 times the capacity: more than 1$"):
         check_tours(env, inst, torch.tensor([[1, 2, 3, 0]]))
+    # A file's instance, demands divided by its own capacity 100: the policy's env (capacity 20) is not its
+    # capacity, so the overload is told as a fraction, not as 22 "units" of another vehicle.
+    inst = {"locs": torch.rand(1, 3, 2), "demand": torch.tensor([[0.0, 60.0, 50.0]]) / 100}
+    with pytest.raises(ValueError, match=r"a route delivers 1.1 times the capacity: more than 1$"):
+        check_tours(env, inst, torch.tensor([[1, 2, 0]]))
 
 
 def test_capacity_mask_and_refill():

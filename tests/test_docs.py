@@ -1,6 +1,7 @@
 """The docs cannot rot: every link in README.md and docs/ points at something that exists (a
 file:line link at a line that holds its symbol), every documented command names only flags its
-program has, and the cheap commands run for real at tiny sizes (slow suite)."""
+program has, the cheap commands run for real at tiny sizes (slow suite), and every generated table in
+the docs is its file's exact content, which its script regenerates from the committed raw data."""
 
 import contextlib
 import dataclasses
@@ -264,3 +265,95 @@ def test_the_command_check_catches_a_wrong_flag_and_a_missing_file(monkeypatch):
     fake = fake.replace(" --no-such-flag 3", " --group-size 3")
     with pytest.raises(AssertionError, match="no results/none/run.sh"):
         test_every_documented_command_names_real_programs_and_flags("fake.md")
+
+
+# -- the generated tables -----------------------------------------------------------------------
+
+# Each findings table the docs show: its committed file and the command (from the repository root) whose
+# stdout regenerates it from the committed raw data. The docs hold a file's exact content between
+# `<!-- BEGIN <file> -->` and `<!-- END -->`.
+GENERATED = {
+    "results/bn_ratio/table.md": ["results/bn_ratio/table.py"],
+    "results/bn_ratio/summary.md": ["results/bn_ratio/table.py", "summary"],
+    "results/search_ranking/table.md": ["results/search_ranking/table.py"],
+    "results/fp16_step_size/table.md": ["results/fp16_step_size/table.py"],
+    "results/tsp100_collapse/paper_size/epochs.md": ["results/tsp100_collapse/curves.py"],
+    "results/tsp100_collapse/paper_size/ablations.md": ["results/tsp100_collapse/ablations.py"],
+    "results/large_n/table.md": ["results/large_n/table.py"],
+    "results/large_n/gaps.md": ["results/large_n/table.py", "gaps"],
+    "results/rl4co_tsp100/table.md": ["results/rl4co_tsp100/table.py"],
+    "results/cpu_bf16_quality/table.md": ["results/cpu_bf16_quality/table.py"],
+}
+NOT_EMBEDDED = {  # generated and checked, but only linked from the docs
+    "results/tsp100_collapse/paper_size/ablations.md",  # 219 lines of per-5-batch rows
+    "results/large_n/table.md",  # 75 lines: the docs hold its gaps against n (gaps.md) and link the rest
+    "results/rl4co_tsp100/table.md",  # RL4CO's own run is still in its first epoch
+}
+BLOCK = re.compile(r"^<!-- BEGIN (\S+) -->\n(.*?)^<!-- END -->$", flags=re.S | re.M)  # whole lines, not `quoted`
+# run as `python <script>` is, from the repository root, but as if matplotlib were not installed: the
+# scripts' optional figures are then not redrawn over the committed ones
+WITHOUT_MATPLOTLIB = (
+    "import os, runpy, sys; sys.modules['matplotlib'] = None; sys.argv = sys.argv[1:]; "
+    "sys.path[0] = os.path.dirname(os.path.abspath(sys.argv[0])); runpy.run_path(sys.argv[0], run_name='__main__')"
+)
+
+
+def difference(name, expected, actual):
+    """None where the two texts are equal byte for byte, else one line naming the first line that differs."""
+    if expected == actual:
+        return None
+    old, new = expected.splitlines(keepends=True), actual.splitlines(keepends=True)
+    i = next((i for i, (a, b) in enumerate(zip(old, new)) if a != b), min(len(old), len(new)))
+    return f"{name}, line {i + 1}: {old[i] if i < len(old) else '(end)'!r} != {new[i] if i < len(new) else '(end)'!r}"
+
+
+def block_problems(doc, text):
+    """Each generated block of a doc's text whose file is missing, is not a generated table, or differs."""
+    problems = []
+    if len(re.findall(r"^<!-- BEGIN ", text, flags=re.M)) != len(BLOCK.findall(text)):
+        problems.append(f"{doc}: a <!-- BEGIN ... --> without its <!-- END -->")
+    for path, content in BLOCK.findall(text):
+        if path not in GENERATED:
+            problems.append(f"{doc}: {path} is not in GENERATED (no command regenerates it)")
+        elif not os.path.exists(os.path.join(ROOT, path)):
+            problems.append(f"{doc}: {path} does not exist")
+        else:
+            problems.append(difference(f"{doc}: the block of {path} against the file", read(path), content))
+    return [p for p in problems if p]
+
+
+def test_the_docs_hold_each_generated_table_exactly():
+    embedded = set()
+    for doc in DOCS:
+        text = read(doc)
+        assert not block_problems(doc, text), "\n".join(block_problems(doc, text))
+        embedded.update(path for path, _ in BLOCK.findall(text))
+    assert embedded == set(GENERATED) - NOT_EMBEDDED
+
+
+@pytest.mark.parametrize("table", sorted(GENERATED))
+def test_each_generated_table_regenerates_from_the_committed_data(table):
+    argv = [sys.executable, "-c", WITHOUT_MATPLOTLIB, *GENERATED[table]]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONIOENCODING": "utf-8"}  # the tables hold ±
+    proc = subprocess.run(argv, cwd=ROOT, capture_output=True, encoding="utf-8", env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    problem = difference(f"{table} against `python {' '.join(GENERATED[table])}`", read(table), proc.stdout)
+    assert problem is None, f"{problem}\nregenerate: python {' '.join(GENERATED[table])} > {table}"
+
+
+def test_a_changed_digit_is_caught():
+    doc = next(doc for doc in DOCS if BLOCK.search(read(doc)))
+    text = read(doc)
+    match = BLOCK.search(text)
+    digit = match.start(2) + re.search(r"\d", match[2]).start()  # the block's first digit
+    changed = text[:digit] + str((int(text[digit]) + 1) % 10) + text[digit + 1 :]
+    assert block_problems(doc, text) == []
+    assert [f"the block of {match[1]} against the file" in p for p in block_problems(doc, changed)] == [True]
+    unclosed = text[: match.end()].replace("<!-- END -->", "") + text[match.end() :]
+    assert any("without its <!-- END -->" in p for p in block_problems(doc, unclosed))
+    # the check of a regenerated table: the committed file with one digit changed
+    table = read(match[1])
+    digit = re.search(r"\d", table).start()
+    changed = table[:digit] + str((int(table[digit]) + 1) % 10) + table[digit + 1 :]
+    assert difference(match[1], table, table) is None
+    assert difference(match[1], table, changed).startswith(f"{match[1]}, line {table[:digit].count(chr(10)) + 1}: ")

@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+import types
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
@@ -172,7 +173,7 @@ def test_an_fp16_run_resumes_in_fp32_or_stops_with_one_line(tmp_path, monkeypatc
     assert planned == taken == 2 * 4 and read_run(run_path)[3]["loop"]["epoch"] == 2
 
 
-def test_a_saved_cuda_generator_state_is_reseeded_on_a_cpu_resume(tmp_path):
+def test_a_saved_cuda_generator_state_is_reseeded_on_a_cpu_resume(tmp_path, monkeypatch):
     _, run_path = run_in_process("reinforce.py", tmp_path, *TINY, "--epochs", "1", *extra("reinforce.py"))
     last_path = os.path.join(run_path, "last.pt")
     last = torch.load(last_path, weights_only=True)
@@ -181,6 +182,14 @@ def test_a_saved_cuda_generator_state_is_reseeded_on_a_cpu_resume(tmp_path):
     last["rng"]["cuda"] = [cuda_state]
     last["hardware"] = {"device": "cuda", "precision": "float16 autocast", "world": 1}
     torch.save(last, last_path)
+    restored, set_rng_state = [], common.set_rng_state
+
+    def recording(state, generator, reseed):  # the instance generator as the resume leaves it
+        reseeded = set_rng_state(state, generator, reseed)
+        restored.append(generator.get_state())
+        return reseeded
+
+    monkeypatch.setattr(common, "set_rng_state", recording)
     resumed = []
     for folder in ("a", "b"):  # the same resume twice: the same re-seeded draws
         shutil.copytree(run_path, tmp_path / folder)
@@ -192,6 +201,93 @@ def test_a_saved_cuda_generator_state_is_reseeded_on_a_cpu_resume(tmp_path):
         assert planned == taken == 2 * 4
         resumed.append(costs(str(tmp_path / folder)))
     assert resumed[0] == resumed[1]
+
+    def stream(epoch, batch):  # the instance generator as a resume at (epoch, batch) re-seeds it
+        run = types.SimpleNamespace(resumed={"args": last["args"], "loop": {"epoch": epoch, "batch": batch}})
+        generator = torch.Generator()
+        set_rng_state(last["rng"], generator, common.resume_seed(run))
+        return generator.get_state()
+
+    epoch, batch = last["loop"]["epoch"], last["loop"]["batch"]
+    assert torch.equal(restored[0], stream(epoch, batch)) and torch.equal(restored[1], restored[0])
+    # another epoch or batch, another stream; (epoch - 1, batch + 10_007) collided with a linear mix
+    others = [stream(epoch, batch + 1), stream(epoch + 1, batch), stream(epoch - 1, batch + 10_007)]
+    assert not any(torch.equal(restored[0], other) for other in others)
+    assert not torch.equal(others[0], others[1])
+
+
+def resume_seed_at(seed, epoch, batch):
+    resumed = {"args": {"seed": seed}, "loop": {"epoch": epoch, "batch": batch}}
+    return common.resume_seed(types.SimpleNamespace(resumed=resumed))
+
+
+def test_resume_seeds_do_not_collide_and_are_the_same_in_every_process():
+    # the pairs a linear mix seed * 1_000_003 + epoch * 10_007 + batch sends to one seed, and a grid
+    positions = [(0, 1, 0), (0, 0, 10_007), (1, 0, 0), (0, 99, 9_310)]
+    positions += [(s, e, b) for s in (0, 1, 42) for e in range(3) for b in (1, 2, 10_008)]
+    seeds = [resume_seed_at(*position) for position in positions]
+    assert len(set(seeds)) == len(positions) and all(0 <= s < 2**63 for s in seeds)
+    env = {**os.environ, "PYTHONHASHSEED": "123"}  # not Python's hash() of a tuple, which differs by process
+    code = (
+        "import types, common; resumed = {'args': {'seed': 42}, 'loop': {'epoch': 3, 'batch': 7}}; "
+        "print(common.resume_seed(types.SimpleNamespace(resumed=resumed)))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, check=True)
+    assert int(out.stdout) == resume_seed_at(42, 3, 7)
+
+
+@pytest.mark.parametrize("saved, here, reseeded", [(0, 1, [0]), (1, 1, []), (8, 1, []), (1, 3, [1, 2])])
+def test_each_saved_cuda_state_with_a_device_is_restored_and_only_the_rest_reseeded(monkeypatch, saved, here, reseeded):
+    # A fake CUDA machine with `here` GPUs resumes a run saved with `saved` (0: on a machine without CUDA).
+    generator = torch.Generator()
+    state = common.rng_state(generator)
+    state["cuda"] = [torch.full((16,), 10 + i, dtype=torch.uint8) for i in range(saved)]  # 16 bytes, as CUDA's
+    gpus = {}  # GPU -> what its generator holds at the end: ("state", first byte) or ("seed", seed)
+
+    def seed_all(seed):
+        gpus.update(dict.fromkeys(range(here), ("seed", seed)))
+
+    def set_states(states):
+        gpus.update({i: ("state", int(s[0])) for i, s in enumerate(states)})
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: here)
+    monkeypatch.setattr(torch.cuda, "manual_seed_all", seed_all)
+    monkeypatch.setattr(torch.cuda, "set_rng_state", lambda s, device: gpus.update({int(device): ("state", int(s[0]))}))
+    monkeypatch.setattr(torch.cuda, "set_rng_state_all", set_states)
+    changes = common.set_rng_state(state, generator, 1000)
+    assert gpus == {i: ("seed", 1001) if i in reseeded else ("state", 10 + i) for i in range(here)}
+    # a run saved without CUDA never drew from it: nothing to report
+    cuda_lines = ["the CUDA generators of cuda:1..cuda:2 (saved 1, here 3)"] if saved and reseeded else []
+    assert [change for change in changes if "CUDA" in change] == cuda_lines
+
+
+class OtherDeviceStream(torch.Generator):
+    """A generator made for a device (`torch.Generator(device)`, as the scripts make theirs) that draws
+    another stream than the CPU's for the same seed, as CUDA's Philox does against the CPU's mt19937;
+    the CPU's default one (`torch.Generator()`) draws the CPU's stream."""
+
+    def __new__(cls, *device):
+        generator = super().__new__(cls, *device)
+        generator.other = bool(device)
+        return generator
+
+    def manual_seed(self, seed):
+        return super().manual_seed(seed + self.other)
+
+
+def test_ppos_fixed_training_set_is_the_same_set_on_any_device(tmp_path, monkeypatch):
+    # --reuse-train-set (implied by --rl4co) trains on one set drawn from the seed. The device change is
+    # faked: the run's generator draws another stream. The set, and so the whole run, must not change.
+    flags = ["--env", "tsp10", *TINY, "--epochs", "1", "--reuse-train-set"]
+    _, on_cpu = run_in_process("ppo.py", tmp_path / "cpu", *flags)
+    monkeypatch.setattr(torch, "Generator", OtherDeviceStream)
+    _, elsewhere = run_in_process("ppo.py", tmp_path / "elsewhere", *flags)
+    monkeypatch.undo()
+    (result, _, _, last), (other_result, _, _, other_last) = read_run(on_cpu), read_run(elsewhere)
+    assert all(torch.equal(last["model"][key], other_last["model"][key]) for key in last["model"])
+    assert result["test_cost"] == other_result["test_cost"]
+    assert not torch.equal(last["rng"]["generator"], other_last["rng"]["generator"])  # the fake did change it
 
 
 @pytest.mark.slow

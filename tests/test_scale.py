@@ -3,6 +3,7 @@
 import glob
 import json
 import os
+import runpy
 import signal
 import stat
 import subprocess
@@ -13,6 +14,7 @@ import torch
 
 import pytest
 
+import common
 from benchmarks import grid as grid_module
 from tests.helpers import CEILING_S, ROOT, wait_for_line, wait_until
 
@@ -162,6 +164,7 @@ def test_gpu_check_records_every_step_skips_past_its_budget_and_keeps_errors(tmp
     gpu_check.main()
     report = json.loads(out.read_text())
     assert report["machine"]["smoke"] and report["machine"]["device"] == "cpu"
+    assert {key: report["machine"][key] for key in common.machine_info()} == common.machine_info()
     # step 1: the five scripts on both envs, then greedy evaluation; the JSON grew after every case
     assert [(r["algo"], r["env"]) for r in report["throughput"]][:5] == [
         (a, "tsp10") for a in gpu_check.UPDATES_PER_BATCH
@@ -172,6 +175,13 @@ def test_gpu_check_records_every_step_skips_past_its_budget_and_keeps_errors(tmp
     # step 2: the first epoch starts at 200 s of 210; the second finds the budget spent
     assert report["reinforce_epoch"] == [{"rl4co": False}] and report["skipped"][0] == "reinforce epoch tsp10 --rl4co"
     assert sum("--compile" in s for s in report["skipped"]) == 10
+
+
+def test_large_n_limits_rows_name_their_machine():
+    measure = runpy.run_path(os.path.join(ROOT, "results", "large_n", "limits.py"), run_name="imported")["measure"]
+    row = measure("greedy", 10)
+    assert (row["kind"], row["n"], row["instances"]) == ("greedy", 10, 16) and row["seconds_per_instance"] > 0
+    assert {key: row[key] for key in common.machine_info()} == common.machine_info()
 
 
 @pytest.mark.slow

@@ -7,6 +7,7 @@ import os
 import re
 import pickle
 import runpy
+import shutil
 import sys
 import types
 
@@ -108,6 +109,73 @@ def test_load_policy_refuses_wrong_data_and_wrong_files(tmp_path):
         load_policy(save_checkpoint(tmp_path / "bad.pt", "tsp10", n_layers=3))
     with pytest.raises(ValueError, match="is not a file"):
         load_policy(str(tmp_path / "missing.pt"))
+
+
+KOOL = os.path.join(ROOT, "checkpoints", "kool")
+
+
+def kool_copy(tmp_path, name, args=None):
+    """Kool et al.'s pretrained `name` copied to a folder of its own, with `args` as its args.json
+    (None: no args.json, as a user who copied only the .pt has it)."""
+    folder = tmp_path / name
+    folder.mkdir()
+    shutil.copy(os.path.join(KOOL, name, "epoch-99.pt"), folder / "epoch-99.pt")
+    if args is not None:
+        (folder / "args.json").write_text(json.dumps(args))
+    return str(folder / "epoch-99.pt")
+
+
+def test_a_kool_tsp_model_alone_loads_without_a_size_and_is_labelled_with_none(tmp_path, monkeypatch, capsys):
+    alone = kool_copy(tmp_path, "tsp_20")
+    policy = load_policy(alone)
+    assert (policy.env.problem, policy.env.num_loc, policy.env.name) == ("tsp", None, "tsp")
+    assert capsys.readouterr().out == ""  # the library prints nothing
+    data = common.kool_dataset(make_env("tsp20"), "test", 32)
+    with_args = load_policy(os.path.join(KOOL, "tsp_20", "epoch-99.pt"))
+    with torch.inference_mode():  # decoding needs no training size: the same tours as with its args.json
+        assert torch.equal(policy.greedy(data).actions, with_args.greedy(data).actions)
+    out = tmp_path / "s.json"
+    solve_module.main([alone, os.path.join(DATA, "tsplib", "eil51.tsp"), "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert "(tsp policy)" in printed and not re.search(r"tsp ?\d", printed.split("\n")[0])
+    assert json.loads(out.read_text())["instances"][0]["cost"] > OPTIMA["tsplib"]["eil51"]
+    # evaluate: which of Kool's test sets is the user's to say, not ours to guess
+    code, err = run_tool(evaluate_module, [alone, "--test-size", "8"], monkeypatch, capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "--env" in err and "args.json" in err, err
+    monkeypatch.setattr(sys, "argv", ["evaluate", alone, "--env", "tsp20", "--test-size", "8", "--json",
+                                      "--modes", "greedy"])  # fmt: skip
+    evaluate_module.main()
+    (row,) = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert (row["trained_on"], row["env"]) == ("tsp", "tsp20")
+    first8 = common.index_instances(data, slice(0, 8))
+    assert row["mean_cost"] == pytest.approx(common.evaluate(with_args, first8).double().mean().item(), abs=1e-6)
+    from benchmarks import precision_gap
+
+    code, err = run_tool(precision_gap, [alone, "--instances", "4", "--samples", "2"], monkeypatch, capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "--env" in err, err
+
+
+@pytest.mark.parametrize(
+    "name, args, message",
+    [
+        ("cvrp_20", None, r"cvrp_20.epoch-99.pt: a CVRP-shaped model of Kool et al.'s without its args.json"),
+        ("cvrp_20", {"problem": "op", "graph_size": 20}, r"problem 'op' .*expected tsp or cvrp"),
+        ("cvrp_20", {"problem": "sdvrp", "graph_size": 20}, r"problem 'sdvrp' .*expected tsp or cvrp"),
+        ("tsp_20", {"problem": "pctsp_det", "graph_size": 20}, r"problem 'pctsp_det' .*expected tsp or cvrp"),
+        ("tsp_20", "{ not json", r"args.json: cannot read it"),
+    ],
+)
+def test_kool_models_of_another_or_an_unknown_problem_are_refused_in_one_line(
+    tmp_path, monkeypatch, capsys, name, args, message
+):
+    path = kool_copy(tmp_path, name, args if not isinstance(args, str) else None)
+    if isinstance(args, str):
+        (tmp_path / name / "args.json").write_text(args)
+    with pytest.raises(ValueError, match=message):
+        load_policy(path)
+    eil51 = os.path.join(DATA, "tsplib", "eil51.tsp")
+    code, err = run_tool(solve_module, [path, eil51], monkeypatch, capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and re.search(message, err), err
 
 
 # -- file formats ----------------------------------------------------------------------------------
@@ -291,6 +359,45 @@ def test_bad_instance_files_name_the_file_and_the_problem(tmp_path, name, text, 
     assert name in str(info.value) or "node" in str(info.value)
 
 
+def a_n32_k5_with(tmp_path, line):
+    """A-n32-k5.vrp with one more header line after CAPACITY."""
+    text = open(os.path.join(DATA, "cvrplib", "A-n32-k5.vrp")).read()
+    text = text.replace("CAPACITY : 100\n", f"CAPACITY : 100\n{line}\n")
+    assert line in text
+    (tmp_path / "A-n32-k5.vrp").write_text(text)
+    return str(tmp_path / "A-n32-k5.vrp")
+
+
+@pytest.mark.parametrize("line", ["DISTANCE : 50", "SERVICE_TIME : 10", "VEHICLES : 5",
+                                  "NODE_COORD_TYPE : THREED_COORDS", "MAX_ROUTE_LENGTH : 50"])  # fmt: skip
+def test_header_keys_that_change_the_problem_are_refused_before_solving(tmp_path, monkeypatch, capsys, line):
+    """A route-length limit, a fleet that can bind, 3-D nodes, a key the reader does not know: refused."""
+    path = a_n32_k5_with(tmp_path, line)
+    key = line.split(" :")[0]
+    with pytest.raises(InstanceError, match=rf"A-n32-k5.vrp:7: ({key} .*not supported|header key {key} )"):
+        read_instances(path)
+    monkeypatch.setattr(solve_module, "solve_instances", lambda *a, **k: pytest.fail("solved a file it refuses"))
+    ckpt = os.path.join(ROOT, "checkpoints", "kool", "cvrp_20", "epoch-99.pt")
+    code, err = run_tool(solve_module, [ckpt, path], monkeypatch, capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and key in err, err
+
+
+@pytest.mark.parametrize("line", ["DISPLAY_DATA_TYPE : COORD_DISPLAY", "VEHICLES : 31", "NODE_COORD_TYPE : TWOD_COORDS",
+                                  "EDGE_WEIGHT_FORMAT : FUNCTION", "OPTIMAL : 784"])  # fmt: skip
+def test_header_keys_that_change_nothing_are_read(tmp_path, line):
+    """A note, a fleet of one vehicle per customer (it cannot bind), the default coordinate type."""
+    (inst,) = read_instances(a_n32_k5_with(tmp_path, line))
+    (shipped,) = read_instances(os.path.join(DATA, "cvrplib", "A-n32-k5.vrp"))
+    assert np.array_equal(inst.coords, shipped.coords) and np.array_equal(inst.demand, shipped.demand)
+
+
+@pytest.mark.parametrize("path", sorted(p for ext in (".tsp", ".vrp", ".pkl", ".npz")
+                                        for p in glob.glob(os.path.join(DATA, "**", f"*{ext}"), recursive=True)),
+                         ids=lambda p: os.path.relpath(p, DATA))  # fmt: skip
+def test_every_shipped_data_file_reads(path):
+    assert read_instances(path)
+
+
 def test_bad_pickles_and_arrays(tmp_path):
     with open(tmp_path / "obj.pkl", "wb") as f:
         pickle.dump([np.zeros((5, 2))], f)  # numpy objects: refused, no class is ever built
@@ -372,6 +479,33 @@ def test_passes_shrink_with_n_above_100_nodes():
     assert per_pass(256, "sample", 5000, 0, 1280) == 1  # never none
 
 
+def test_solve_keeps_the_candidate_cheapest_by_the_cost_it_reports():
+    """TSPLIB rounds each edge: [0, 2, 1, 3] is shorter in the plane (11.21 < 11.62) but costs 12 > 11."""
+    inst = FileInstance("t", "tsp", np.array([[5.0, 5.0], [3.0, 0.0], [3.0, 2.0], [5.0, 3.0]]), None, None,
+                        [1, 2, 3, 4], "EUC_2D", "mem")  # fmt: skip
+    candidates = torch.tensor([[[0, 2, 1, 3], [0, 1, 2, 3]]])  # (B, M, T): what a 2-start multistart returned
+
+    class TwoTours:  # a policy whose multistart gives exactly these two tours
+        env = make_env("tsp4")
+
+        def greedy(self, instance, num_traj=1, multistart=False):
+            return common.Decoded(candidates, None)
+
+    assert [file_cost(inst, tour) for tour in candidates[0].tolist()] == [12, 11]
+    (row,) = solve_module.solve_instances(TwoTours(), [inst], "multistart", num_starts=2)
+    assert (row["cost"], row["tour"]) == (11, [1, 2, 3, 4])
+
+
+def test_cvrp_multistart_passes_count_customers_not_the_depot(tmp_path, monkeypatch):
+    """21 nodes = 20 customers = 20 starts: 4 x 10 trajectories hold 2 instances (21 starts would give 1)."""
+    policy = load_policy(save_checkpoint(tmp_path / "best.pt", "cvrp10"))
+    passes, best = [], solve_module.best_solutions
+    spy = lambda p, batch, *a: passes.append(len(batch["locs"])) or best(p, batch, *a)  # noqa: E731
+    monkeypatch.setattr(solve_module, "best_solutions", spy)
+    solve_module.solve_instances(policy, random_instances("cvrp", 3, 21), "multistart", batch_size=10)
+    assert passes == [2, 1]
+
+
 def run_tool(module, argv, monkeypatch, capsys):
     monkeypatch.setattr(sys, "argv", [module.__name__, *argv])
     with pytest.raises(SystemExit) as stop:
@@ -396,12 +530,15 @@ def test_evaluate_on_another_size_and_on_tsplib_files(tmp_path, monkeypatch, cap
     assert [r["instances_per_pass"] for r in rows] == [1024, 1024 // 20]
     model_mib = sum(p.numel() * 4 for p in policy.parameters()) / 2**20
     assert all(model_mib < r["peak_memory_mib"] < 2**20 for r in rows)
+    machine = common.machine_info()  # every row names the machine it was measured on
+    assert all({key: r[key] for key in machine} == machine for r in rows)
     mine = str(tmp_path / "mine.tsp")  # a user's instance: no published optimum
     write_tsplib(mine, random_instances("tsp", 1, 30, scale=1000.0)[0]._replace(name="mine", distance="EUC_2D"))
     files = [os.path.join(DATA, "tsplib", f) for f in ("eil51.tsp", "st70.tsp")] + [mine]
     monkeypatch.setattr(sys, "argv", ["evaluate", ckpt, "--files", *files, "--modes", "greedy", "--json"])
     evaluate_module.main()
     *per_instance, summary = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert all({key: r[key] for key in machine} == machine for r in [*per_instance, summary])
     assert per_instance[-1]["optimum"] is None and (summary["instances"], summary["with_optimum"]) == (3, 2)
     per_instance = per_instance[:2]
     for row in per_instance:
@@ -484,6 +621,43 @@ def test_training_prints_its_precision_and_refuses_out_of_range_seeds(tmp_path, 
     )
     assert ": cpu, bfloat16 autocast, " in out.splitlines()[0]
     assert all(p.dtype == torch.float32 for p in load_policy(os.path.join(run_path, "best.pt")).parameters())
+
+
+def test_bf16_without_bf16_matrix_units_says_it_is_emulated_with_a_measured_ratio(tmp_path, monkeypatch, capsys):
+    import pomo
+
+    monkeypatch.delenv("CPU_AUTOCAST_FOR_TESTS", raising=False)
+    timed = []  # the dtypes the start timed, in order
+
+    def fake_seconds(dtype, size):
+        timed.append((dtype, size))
+        return {torch.float32: 0.002, torch.bfloat16: 0.25}[dtype]
+
+    monkeypatch.setattr(common, "matmul_seconds", fake_seconds)
+
+    def start(units: bool, *flags):
+        """parse_args of pomo.py on a CPU with or without bf16 units -> (autocast dtype, what it printed)."""
+        monkeypatch.setattr(common, "bf16_matrix_units", lambda: units)
+        monkeypatch.setattr(sys, "argv", ["pomo.py", "--run-dir", str(tmp_path), "--device", "cpu", *flags])
+        _, run = common.parse_args(pomo.Args, "pomo.py")
+        return run.amp_dtype, capsys.readouterr().out
+
+    amp_dtype, out = start(False, "--dtype", "bf16")
+    assert amp_dtype == torch.bfloat16  # the run goes on in bf16: its numerics may be what the user wants
+    assert out == (
+        "--dtype bf16: this CPU has no bf16 matrix units, so bf16 is emulated here: a 256x256 matmul takes "
+        "125x as long as in fp32 (measured now); the run goes on\n"
+    )
+    assert sorted(timed, key=str) == [(torch.bfloat16, 256), (torch.float32, 256)]
+    timed.clear()
+    assert start(True, "--dtype", "bf16") == (torch.bfloat16, "") and timed == []  # units: no line, no timing
+    for units in (False, True):  # auto never picks bf16 on the CPU, units or not
+        amp_dtype, out = start(units)
+        assert amp_dtype is None and "emulated" not in out and timed == []
+        assert common.resolve_device("cpu", "auto") == (torch.device("cpu"), None)
+    assert start(False, "--dtype", "fp32") == (None, "")
+    # the real timing: one small matmul's seconds, a fraction of a second
+    assert all(0 < common.matmul_seconds(dtype, 256) < 1 for dtype in (torch.float32, torch.bfloat16))
 
 
 def test_track_mirrors_tensorboard_to_wandb_when_asked(tmp_path, monkeypatch):

@@ -6,7 +6,9 @@
 # 5,120 instances, validation and test on 1,000 of Kool's instances). 36 runs; a finished run keeps
 # its result.json and TensorBoard log (the table reads losses/first_clipfrac and first_approx_kl, the
 # ratio at each batch's first update, before any step), its checkpoints are deleted.
-#   bash results/bn_ratio/run.sh   # then: python results/bn_ratio/table.py
+#   bash results/bn_ratio/run.sh
+#   then: python results/bn_ratio/table.py > results/bn_ratio/table.md
+#   and:  python results/bn_ratio/table.py summary > results/bn_ratio/summary.md
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 for env in tsp20 cvrp20; do
@@ -19,7 +21,7 @@ for env in tsp20 cvrp20; do
         # the folder with a result.json (finished) or else a last.pt (to resume); none: a new run
         finished=$(for d in "$root"/${env}__${algo}__${seed}__*/; do [ -f "$d/result.json" ] && echo "$d"; done 2>/dev/null | head -1 || true)
         existing=$(for d in "$root"/${env}__${algo}__${seed}__*/; do [ -f "$d/last.pt" ] && echo "$d"; done 2>/dev/null | head -1 || true)
-        if [ -n "$finished" ]; then continue; fi
+        if [ -n "$finished" ]; then echo "finished, left as it is: $finished (to rerun from scratch, move $root away)"; continue; fi
         if [ -n "$existing" ]; then
           python $algo.py --resume "$existing"
         else

@@ -1,6 +1,6 @@
 """The bf16-against-fp32 quality table of docs/performance.md, from the runs of results/cpu_bf16_quality/run.sh.
 
-python results/cpu_bf16_quality/table.py
+python results/cpu_bf16_quality/table.py > results/cpu_bf16_quality/table.md
 """
 
 import glob

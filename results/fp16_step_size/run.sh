@@ -8,7 +8,8 @@
 # Kool's instances. CPU fp16 is slow (no fp16 matrix units): about 10 minutes per run on one core.
 # Resumes a run that has a last.pt; a finished run keeps its result.json and TensorBoard log, and its
 # checkpoints are deleted (5 MB each; the table needs only the logs).
-#   bash results/fp16_step_size/run.sh   # then: python results/fp16_step_size/table.py
+#   bash results/fp16_step_size/run.sh
+#   then: python results/fp16_step_size/table.py > results/fp16_step_size/table.md
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export CPU_AUTOCAST_FOR_TESTS=1  # lets --device cpu --dtype fp16 through
@@ -20,7 +21,7 @@ for algo in ppo grpo; do
     # the folder with a result.json (finished) or else a last.pt (to resume); none: a new run
     finished=$(for d in "$root"/tsp20__*/; do [ -f "$d/result.json" ] && echo "$d"; done 2>/dev/null | head -1 || true)
     existing=$(for d in "$root"/tsp20__*/; do [ -f "$d/last.pt" ] && echo "$d"; done 2>/dev/null | head -1 || true)
-    if [ -n "$finished" ]; then continue; fi
+    if [ -n "$finished" ]; then echo "finished, left as it is: $finished (to rerun from scratch, move $root away)"; continue; fi
     if [ -n "$existing" ]; then
       python $algo.py --resume "$existing"
     else

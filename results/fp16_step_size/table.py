@@ -1,6 +1,6 @@
 """The fp16 step-size table and figure, from the runs of results/fp16_step_size/run.sh.
 
-    python results/fp16_step_size/table.py   # the markdown table on stdout; update_norm.png with matplotlib
+    python results/fp16_step_size/table.py > results/fp16_step_size/table.md   # and update_norm.png with matplotlib
 
 Per epoch and run: the mean update norm (`charts/update_norm`: the L2 norm of the weights' change over
 a batch's 8 updates), the clipped runs' norm over the unclipped ones', the GradScaler's loss scale at
@@ -73,14 +73,15 @@ for (algo, clip), run in runs.items():
     if run and run[1]:
         r = run[1]
         cells = f"{r['test_cost']:.4f} | {r['gradient_updates']} | {r['scaler_skips']}"
-        print(f"| {algo}, clip of {clip} gradients | {cells} |")
+        print(f"| {algo}, clip of {'true' if clip == 'unscaled' else clip} gradients | {cells} |")
 try:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 except ImportError:
-    sys.exit("(no figure: matplotlib is not installed; pip install matplotlib)")
+    print("(no figure: matplotlib is not installed; pip install matplotlib)", file=sys.stderr)
+    sys.exit()  # the table is complete: not a failure
 fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
 for ax, algo in zip(axes, ("ppo", "grpo")):
     for clip, style in (("scaled", "-"), ("unscaled", "--")):
@@ -98,4 +99,4 @@ for ax, algo in zip(axes, ("ppo", "grpo")):
 axes[0].set_ylabel("update norm per batch (L2 of the weights' change)")
 fig.tight_layout()
 fig.savefig(os.path.join(HERE, "update_norm.png"), dpi=110)
-print(f"wrote {os.path.join(HERE, 'update_norm.png')}")
+print(f"wrote {os.path.join(HERE, 'update_norm.png')}", file=sys.stderr)  # not into the table when stdout is redirected

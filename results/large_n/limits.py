@@ -13,7 +13,7 @@ the scoring pass's (B, M, T, n) log-probabilities with T = n, and, for training,
 paper's batch of 256 by linear extrapolation from the 8 measured (the memory is linear in the batch).
 Run it on a quiet machine; rows go to results/large_n/limits.jsonl.
 
-    python results/large_n/limits.py            # then: python results/large_n/table.py
+    python results/large_n/limits.py            # then: python results/large_n/table.py > results/large_n/table.md
 """
 
 import json
@@ -27,7 +27,7 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)
 from benchmarks.evaluate import peak_memory_mib  # noqa: E402
-from common import generate, load_policy, make_env  # noqa: E402
+from common import generate, load_policy, machine_info, make_env  # noqa: E402
 
 CHECKPOINT = os.path.join(ROOT, "checkpoints", "tsp50", "best.pt")
 OUT = os.path.join(ROOT, "results", "large_n", "limits.jsonl")
@@ -67,6 +67,7 @@ def measure(kind: str, n: int) -> dict:
         "peak_added_mib": peak_memory_mib(torch.device("cpu")) - before,
         "baseline_mib": before,
         "attention_scores_one_layer_mib": attention_mib,
+        **machine_info(),
     }
     if kind != "greedy":
         row["scoring_tensor_mib"] = batch * n * n * 4 / 2**20  # (B, M=1, T=n, n) float32

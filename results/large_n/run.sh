@@ -4,7 +4,7 @@
 # test seed (1234) at n = 20, 50, 100, 200, 500; 1,000 instances up to 100 nodes, 200 at 200, 100 at 500.
 #   bash results/large_n/run.sh references   # LKH (elkai) / HGS (hygese) costs, cached in results/reference/
 #   bash results/large_n/run.sh evaluate     # greedy and x8 per n, one process per mode (its own peak memory)
-#   python results/large_n/table.py          # table.md and gap.png
+#   python results/large_n/table.py > results/large_n/table.md   # and gap.png; gaps.md: table.py
 # References: pip install elkai hygese. Their settings grow with n so that each stays near-optimal
 # (LKH runs per instance: 10 up to 100 nodes, 5 at 200, 3 at 500; HGS seconds per instance: 0.3 up to
 # 50 customers, 0.5 at 100, 2 at 200, 5 at 500); each cache file records its solver and settings.

@@ -1,8 +1,9 @@
 """The larger-instances table and figure (issue 23, item 3) from results/large_n/rows.jsonl (run.sh
-evaluate), tsplib_large.jsonl and limits.jsonl (limits.py): writes results/large_n/table.md and, where
-matplotlib is installed, results/large_n/gap.png (gap against n, one line per problem and mode).
+evaluate), tsplib_large.jsonl and limits.jsonl (limits.py): prints results/large_n/table.md and, where
+matplotlib is installed, writes results/large_n/gap.png (gap against n, one line per problem and mode).
 
-    python results/large_n/table.py
+    python results/large_n/table.py > results/large_n/table.md        # and gap.png
+    python results/large_n/table.py gaps > results/large_n/gaps.md   # the gaps against n, one row per problem
 """
 
 import json
@@ -41,11 +42,37 @@ def reference_note(env: str) -> str:
     return f"{cache['solver'].split(' ')[0]} ({settings})"
 
 
+def percent(value: float) -> str:
+    """Three significant figures, at most two decimals: 0.05%, 9.09%, 13.4%, 151%."""
+    return f"{value:.2f}%" if value < 10 else f"{value:.1f}%" if value < 100 else f"{value:.0f}%"
+
+
+def gaps(by: dict) -> list:
+    """The greedy (x8) gap of each problem and checkpoint against n: one row per problem and checkpoint."""
+    sizes = sorted({int(env.lstrip("tscvrp")) for _, env, _ in by})
+    columns = [f"{n} (trained)" if n == 50 else str(n) for n in sizes]  # the checkpoints are 50-node ones
+    columns[0] = f"n = {columns[0]}"
+    lines = ["| greedy gap (x8 gap) | " + " | ".join(columns) + " |", "|---|" + "---|" * len(sizes)]
+    for problem in ("tsp", "cvrp"):
+        for name in ("Kool's", "ours"):
+            cells = []
+            for n in sizes:
+                greedy, aug = by.get((name, f"{problem}{n}", "greedy")), by.get((name, f"{problem}{n}", "aug"))
+                cells.append(
+                    f"{percent(greedy['gap_percent'])} ({percent(aug['gap_percent'])})" if greedy and aug else ""
+                )
+            lines.append(f"| {problem.upper()}, {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def main():
     rows = read_jsonl("rows.jsonl")
     if not rows:
         sys.exit("no results/large_n/rows.jsonl: run `bash results/large_n/run.sh evaluate` first")
     by = {(label(r["checkpoint"]), r["env"], r["mode"]): r for r in rows}
+    if sys.argv[1:] == ["gaps"]:
+        print("\n".join(gaps(by)))
+        return
     lines = [
         "### Kool's generator and test seed at growing n: 50-node checkpoints, ours and Kool et al.'s",
         "",
@@ -107,9 +134,7 @@ def main():
                 f"{r['peak_added_mib']:.0f} | {r['attention_scores_one_layer_mib']:.0f} | "
                 f"{fmt(r.get('scoring_tensor_mib'), '.0f')} | {fmt(r.get('paper_batch_estimate_gib'), '.1f')} |"
             )
-    with open(os.path.join(HERE, "table.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    print("\n".join(lines))  # the table on stdout only, so that a check can regenerate it without writing
     try:
         import matplotlib
 
@@ -141,7 +166,7 @@ def main():
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(os.path.join(HERE, "gap.png"), dpi=120)
-    print("wrote results/large_n/gap.png")
+    print("wrote results/large_n/gap.png", file=sys.stderr)  # not into the redirected table
 
 
 if __name__ == "__main__":

@@ -7,9 +7,11 @@
 # of results/reference/. Each run's evaluations go to <run>/search_<part>.jsonl (benchmarks.evaluate
 # --json), one file per part, written whole or not at all. The cheap parts go first for every run and
 # sampling 1,280 (80% of the evaluation time) last; a finished run or part is skipped, so the script
-# resumes where it stopped.
-#   bash results/search_ranking/run.sh          # then: python results/search_ranking/table.py
+# resumes where it stopped. On a fresh clone every run and part is committed, so it does nothing: to rerun
+# from scratch, move results/search_ranking/runs away first.
+#   bash results/search_ranking/run.sh          # all 20 runs
 #   bash results/search_ranking/run.sh tsp20    # one env's 10 runs only (tsp20 or cvrp20)
+#   then: python results/search_ranking/table.py > results/search_ranking/table.md
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 root=results/search_ranking/runs  # ignored by git (runs/): commit the search_*.jsonl files with git add -f

@@ -1,6 +1,6 @@
 """The ranking-under-search table, from the evaluations of results/search_ranking/run.sh.
 
-    python results/search_ranking/table.py
+    python results/search_ranking/table.py > results/search_ranking/table.md
 
 Per env: one row per algorithm, one column per decoding mode; each cell is the mean test cost over the
 seeds ± the sample std, with the gap to the per-instance references and the algorithm's rank in that
@@ -48,7 +48,7 @@ for env in ("tsp20", "cvrp20"):
     for label, _, _ in COLUMNS:
         means = {a: statistics.mean(c for c, _ in cells[a, label]) for a in ALGOS if (a, label) in cells}
         ranks.update({(a, label): i + 1 for i, a in enumerate(sorted(means, key=means.get))})
-    print(f"### {env}: test cost on the first 1,000 of Kool's test set (mean ± std over seeds; gap; rank)\n")
+    print(f"#### {env}: test cost on the first 1,000 of Kool's test set (mean ± std over seeds; gap; rank)\n")
     print("| algorithm | " + " | ".join(label for label, _, _ in COLUMNS) + " |")
     print("|---|" + "---|" * len(COLUMNS))
     for algo in ALGOS:

@@ -1,7 +1,7 @@
 """Per-epoch summary and per-batch curves of the paper-size REINFORCE tsp100 runs (run.sh's (a) and (b),
 and the epoch-1 ablations of ablations.py), from their TensorBoard logs:
 
-    python results/tsp100_collapse/curves.py   # writes paper_size/epochs.md and, with matplotlib, paper_size/curves.png
+    python results/tsp100_collapse/curves.py > results/tsp100_collapse/paper_size/epochs.md   # matplotlib: curves.png
 
 Per run and epoch: batches logged, greedy validation cost (10,000 of Kool's validation instances), the
 frozen baseline's greedy cost and whether the baseline was replaced, the sampled training cost (mean,
@@ -10,7 +10,8 @@ batch's own, in running standard deviations), the share of positive advantages, 
 (|tanh| > 0.99, measured at the epoch's end), the gradient norm before clipping (median and max over the
 finite ones: a step the GradScaler skips has an infinite one), the update norm (the norm of the
 parameter change, median over the steps taken) and, under fp16, the loss scale at the epoch's end and the steps the
-GradScaler skipped in the epoch. The figure: sampled cost, batch-norm drift and gradient norm per batch.
+GradScaler skipped in the epoch, and the share of the training pass's feasible logits at +10 in fp16 with the
+share of steps where two or more sit there (logged since --rl4co-fp16-logits). The figure: sampled cost, batch-norm drift and gradient norm per batch.
 """
 
 import glob
@@ -29,6 +30,9 @@ RUNS = {  # run folder: (label, instances per epoch); the quarter-size reruns ar
     "ablate_train_mode_fp16": ("(a) from epoch 0, train mode", EPOCH_SIZE),
     "ablate_eval_mode_fp32": ("(a) from epoch 0, fp32", EPOCH_SIZE),
     "ablate_blend_baseline": ("(a) from epoch 0, --bl-warmup-epochs 2", EPOCH_SIZE),
+    "train_mode_fp16": ("(a) from epoch 0, train mode, to epoch 3", EPOCH_SIZE),
+    "fp16_logits_fp32": ("(a) from epoch 0, fp32, --rl4co-fp16-logits", EPOCH_SIZE),
+    "fp32_control": ("(a) from epoch 0, fp32, to epoch 3", EPOCH_SIZE),
     "quarter_rl4co": ("quarter size, --rl4co, fp32", QUARTER_EPOCH_SIZE),
     "quarter_textbook": ("quarter size, textbook, fp32", QUARTER_EPOCH_SIZE),
 }
@@ -58,12 +62,23 @@ def fmt(value, spec):
     return "" if value is None else format(value, spec)
 
 
+def top_share(run, epoch, epoch_size) -> str:
+    """The training pass's feasible logits at +10 in fp16 and the steps with two or more there (LogitStats):
+    mean (max) over the epoch's batches, in percent; blank for the runs logged before these diagnostics."""
+    share = per_batch(run, "diagnostics/saturated_positive", epoch, epoch_size)
+    ties = per_batch(run, "diagnostics/saturated_ties", epoch, epoch_size)
+    if not share:
+        return ""
+    percent = lambda v: f"{100 * statistics.mean(v):.3f}% ({100 * max(v):.3f}%)"  # noqa: E731
+    return f"{percent(share)} / {percent(ties)}"
+
+
 def main():
     lines = [
         "| run | epoch | batches | val cost | baseline (replaced) | sampled cost: mean / max / last 20 | "
         "BN drift: mean / max | positive adv. | saturated logits | grad norm: median / max | update norm: median | "
-        "loss scale (skips) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "loss scale (skips) | logits at +10: share / tied steps, mean (max) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     runs = {name: load(name) for name in RUNS}
     for name, (label, epoch_size) in RUNS.items():
@@ -93,12 +108,9 @@ def main():
                 f"{fmt(per_epoch(run, 'diagnostics/saturated_logits', epoch), '.3f')} | "
                 f"{statistics.median(finite):.1f} / {max(finite):.1f} | {statistics.median(update):.4f} | "
                 + (f"{scale[-1]:.0f} ({skipped:.0f})" if scale and scale[-1] != 1 else "fp32")
-                + " |"
+                + f" | {top_share(run, epoch, epoch_size)} |"
             )
-    os.makedirs(os.path.join(HERE, "paper_size"), exist_ok=True)
-    with open(os.path.join(HERE, "paper_size", "epochs.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    print("\n".join(lines))  # the table on stdout only, so that a check can regenerate it without writing
     try:
         import matplotlib
 
@@ -126,8 +138,9 @@ def main():
     bottom.set_xlabel("epoch (391 batches each; the warm-up is epoch 0)")
     top.set_title("REINFORCE, tsp100, the paper's model, batch and epoch size (seed 42)")
     fig.tight_layout()
+    os.makedirs(os.path.join(HERE, "paper_size"), exist_ok=True)
     fig.savefig(os.path.join(HERE, "paper_size", "curves.png"), dpi=120)
-    print("wrote results/tsp100_collapse/paper_size/curves.png")
+    print("wrote results/tsp100_collapse/paper_size/curves.png", file=sys.stderr)  # not into the redirected table
 
 
 if __name__ == "__main__":

@@ -7,18 +7,26 @@
 # Each run starts, or resumes from its last.pt (SIGTERM saves one mid-epoch); a finished run (its
 # result.json exists) is left as it is. Hours on 2 cores:
 #   nice -n 10 bash results/tsp100_collapse/run.sh rl4co_fp16 &   nice -n 10 bash results/tsp100_collapse/run.sh textbook_fp32 &
-# Then: python results/tsp100_collapse/curves.py   # the per-epoch table and the figure, from the committed logs
+# Controls from the committed state at the end of (a)'s epoch 0, each one change, through epoch 3:
+#   train_mode_fp16: --no-rl4co-eval-mode (fp16): with (a), the pair that tests "eval mode, then ahead";
+#   fp16_logits_fp32: --rl4co-fp16-logits --dtype fp32: RL4CO's fp16 pointer logits, fp32 elsewhere;
+#   fp32_control: --dtype fp32, the same state without the flag: fp16_logits_fp32's control.
+# Then: python results/tsp100_collapse/curves.py > results/tsp100_collapse/paper_size/epochs.md   # and the figure
+# To rerun a finished run from scratch, move its folder away; to redo its epochs 1-3, delete its result.json.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 name=${1:?which run: rl4co_fp16 or textbook_fp32}
 case $name in
   rl4co_fp16) flags=(--rl4co --device cpu --dtype fp16); export CPU_AUTOCAST_FOR_TESTS=1 ;;
   textbook_fp32) flags=(--device cpu --dtype fp32) ;;
-  *) echo "unknown run $name: expected rl4co_fp16 or textbook_fp32" >&2; exit 2 ;;
+  train_mode_fp16) flags=(--no-rl4co-eval-mode); export CPU_AUTOCAST_FOR_TESTS=1 ;;
+  fp16_logits_fp32) flags=(--rl4co-fp16-logits --dtype fp32) ;;
+  fp32_control) flags=(--dtype fp32) ;;
+  *) echo "unknown run $name: expected rl4co_fp16, textbook_fp32, train_mode_fp16, fp16_logits_fp32 or fp32_control" >&2; exit 2 ;;
 esac
 root=results/tsp100_collapse/runs/$name
 for done in "$root"/tsp100__*/result.json; do
-  if [ -f "$done" ]; then echo "$name has finished: $done (its best.pt is committed)"; exit 0; fi
+  if [ -f "$done" ]; then echo "$name has finished: $done (its best.pt is committed; to rerun it from scratch, move $root away)"; exit 0; fi
 done
 existing=$(for d in "$root"/tsp100__*/; do [ -f "$d/last.pt" ] && echo "$d"; done 2>/dev/null | head -1 || true)
 # A fresh clone has run (a)'s log but not its last.pt (29 MB): it continues from the committed state at
@@ -32,4 +40,10 @@ fi
 if [ -n "$existing" ]; then
   exec python reinforce.py --resume "$existing" --epochs 4
 fi
+state_run=$root/tsp100__reinforce__42__1797419724  # the controls: a copy of (a)'s epoch-0 state, one change
+case $name in
+  train_mode_fp16 | fp16_logits_fp32 | fp32_control)
+    mkdir -p "$state_run" && cp "$state" "$state_run/last.pt"
+    exec python reinforce.py --resume "$state_run" --epochs 4 "${flags[@]}" ;;
+esac
 exec python reinforce.py --env tsp100 --epochs 4 --seed 42 --run-dir "$root" "${flags[@]}"
