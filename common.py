@@ -925,10 +925,13 @@ def matmul_seconds(dtype: torch.dtype, size: int) -> float:
 def bf16_emulation_note(size: int = 256) -> Optional[str]:
     """None where the CPU multiplies bf16 in hardware; else the start line of a bf16 run: bf16 is emulated here,
     and how much slower, measured now on this CPU (a constant would be another CPU's): 6 small matmuls, a
-    fraction of a second even emulated."""
+    fraction of a second even emulated. Also None where bf16 is measured at most 2x fp32's time: a torch too
+    old to name the CPU's units (before ~2.4) says "none" on a CPU that has them."""
     if bf16_matrix_units():
         return None
     ratio = matmul_seconds(torch.bfloat16, size) / matmul_seconds(torch.float32, size)
+    if ratio <= 2:
+        return None
     return (
         f"--dtype bf16: this CPU has no bf16 matrix units, so bf16 is emulated here: a {size}x{size} matmul takes "
         f"{ratio:.3g}x as long as in fp32 (measured now); the run goes on"

@@ -651,6 +651,12 @@ def test_bf16_without_bf16_matrix_units_says_it_is_emulated_with_a_measured_rati
     assert sorted(timed, key=str) == [(torch.bfloat16, 256), (torch.float32, 256)]
     timed.clear()
     assert start(True, "--dtype", "bf16") == (torch.bfloat16, "") and timed == []  # units: no line, no timing
+    # no units named (an older torch cannot name them) but bf16 measured fast: no line
+    monkeypatch.setattr(
+        common, "matmul_seconds", lambda dtype, size: {torch.float32: 0.002, torch.bfloat16: 0.001}[dtype]
+    )
+    assert start(False, "--dtype", "bf16") == (torch.bfloat16, "")
+    monkeypatch.setattr(common, "matmul_seconds", fake_seconds)
     for units in (False, True):  # auto never picks bf16 on the CPU, units or not
         amp_dtype, out = start(units)
         assert amp_dtype is None and "emulated" not in out and timed == []
