@@ -90,13 +90,14 @@ class Run(NamedTuple):
     table: str  # "epoch-matched" or "update-matched"
 
 
-def grid(scale: str):
+def grid(scale: str, seeds=tuple(SEEDS)):
+    """The runs of the grid at `scale`; `seeds`: the epoch-matched runs' seeds (the paper's two by default)."""
     spec = SCALES[scale]
     runs = [
         Run(algo, env, seed, spec["epochs"], "epoch-matched")
         for env in spec["envs"]
         for algo in ALGOS
-        for seed in SEEDS
+        for seed in seeds
     ]
     runs += [
         Run(algo, env, 42, MATCHED_FACTOR * spec["epochs"], "update-matched")
@@ -284,6 +285,9 @@ def main():
     parser.add_argument("--root", default=None, help="where the run folders go (default runs/grid or runs/grid_cpu)")
     parser.add_argument("--scale", choices=sorted(SCALES), default="paper")
     parser.add_argument("--only", nargs="*", default=[], help="filters like algo=grpo,pomo env=tsp100 seed=42")
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", default=SEEDS, help="the epoch-matched runs' seeds (default: the paper's 42 123)"
+    )
     parser.add_argument("--dry-run", action="store_true", help="print what would run and stop")
     parser.add_argument("--rl4co", action="store_true", help="run every script with --rl4co (the paper's RL4CO setup)")
     parser.add_argument("--flags", default="", help="more flags for every new run, e.g. --flags='--dtype bf16'")
@@ -304,7 +308,7 @@ def main():
     root = opts.root or os.path.join(
         "runs", ("grid" if opts.scale == "paper" else f"grid_{opts.scale}") + ("_rl4co" if opts.rl4co else "")
     )
-    runs, opts.flags = select(grid(opts.scale), opts.only), tuple(shlex.split(opts.flags))
+    runs, opts.flags = select(grid(opts.scale, opts.seeds), opts.only), tuple(shlex.split(opts.flags))
     if not runs:
         parser.error(f"--only {' '.join(opts.only)} selects no run")
     if opts.jobs < 0 or (opts.jobs and opts.devices):

@@ -1,7 +1,9 @@
 """The non-training scripts: inference modes and gaps, the experiment grid, the report."""
 
 import glob
+import importlib.util
 import json
+import math
 import os
 import subprocess
 import sys
@@ -121,6 +123,8 @@ def test_grid_composition_and_filters():
     }
     assert len(grid_module.select(runs, ["algo=grpo,pomo", "env=tsp100"])) == 5  # 2 + 2 seeds, POMO 800
     assert {r.env for r in grid_module.grid("cpu")} == {"tsp20", "cvrp20"}
+    more = grid_module.select(grid_module.grid("cpu", (7, 1)), ["table=epoch-matched", "algo=grpo", "env=tsp20"])
+    assert [(r.seed, r.epochs) for r in more] == [(7, 5), (1, 5)]  # other seeds, the same runs
     with pytest.raises(SystemExit, match="--only 'colour=red' is invalid"):
         grid_module.select(runs, ["colour=red"])
 
@@ -451,3 +455,16 @@ def test_throughput_rows_name_their_machine(monkeypatch, capsys):
     (row,) = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert row["env"] == "tsp10" and row["greedy_eval_instances_per_s"] > 0 and row["device"] == "cpu"
     assert {key: row[key] for key in common.machine_info()} == common.machine_info()
+
+
+def test_grpo_vs_p3o_pairs_seeds_with_a_t_interval():
+    path = os.path.join(ROOT, "results", "grpo_vs_p3o", "table.py")
+    spec = importlib.util.spec_from_file_location("grpo_vs_p3o_table", path)
+    table = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(table)
+    mean, half = table.paired_interval([-1.0, -2.0, -3.0])  # sd 1, n 3: t(2) = 4.303
+    assert mean == -2.0 and half == pytest.approx(4.303 / math.sqrt(3))
+    assert table.verdict(mean, half, 3) == "not distinguishable with 3 seeds"  # -2 +- 2.48 holds 0
+    mean, half = table.paired_interval([-1.0, -1.1, -0.9, -1.0, -1.0])
+    assert table.verdict(mean, half, 5) == "GRPO lower" and table.verdict(-mean, half, 5) == "P3O lower"
+    assert table.verdict(*table.paired_interval([0.5]), 1) == "not distinguishable with 1 seeds"

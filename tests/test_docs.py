@@ -283,6 +283,7 @@ GENERATED = {
     "results/large_n/gaps.md": ["results/large_n/table.py", "gaps"],
     "results/rl4co_tsp100/table.md": ["results/rl4co_tsp100/table.py"],
     "results/cpu_bf16_quality/table.md": ["results/cpu_bf16_quality/table.py"],
+    "results/grpo_vs_p3o/table.md": ["results/grpo_vs_p3o/table.py"],
 }
 NOT_EMBEDDED = {  # generated and checked, but only linked from the docs
     "results/tsp100_collapse/paper_size/ablations.md",  # 219 lines of per-5-batch rows

@@ -21,22 +21,4 @@ case $only in
   *) echo "unknown env $only: expected tsp20, cvrp20 or nothing (both)" >&2; exit 2 ;;
 esac
 python -m benchmarks.grid --scale cpu --only table=epoch-matched ${only:+env=$only} --root "$root"
-for part in decode sample128 sample1280; do
-  case $part in
-    decode) modes=(--modes greedy multistart aug aug_multistart beam aug_beam --beam-width 16) ;;
-    sample128) modes=(--modes sample --num-samples 128) ;;
-    sample1280) modes=(--modes sample --num-samples 1280) ;;
-  esac
-  for best in "$root"/${only:-*}__*/*/best.pt; do
-    run=$(dirname "$best")
-    out=$run/search_$part.jsonl
-    if [ -f "$out" ]; then continue; fi
-    # a run that is still training (another grid process holds it) has a best.pt that is not yet its last
-    if [ ! -f "$run/result.json" ]; then echo "$run: still training, not evaluated" >&2; continue; fi
-    env=$(basename "$(dirname "$run")" | cut -d_ -f1)
-    echo "$run: $part" >&2
-    python -m benchmarks.evaluate "$best" "${modes[@]}" --test-size 1000 \
-      --reference "results/reference/${env}_test.json" --json > "$out.tmp"
-    mv "$out.tmp" "$out"
-  done
-done
+bash results/search_ranking/evaluate.sh "$root" "$only"

@@ -26,52 +26,64 @@ COLUMNS = [  # (label, mode, trajectories per instance or None)
 ]
 
 
-def load(env):
-    """{(algo, column label): [(mean cost, gap %) per seed]}"""
+def load_by_seed(env, root=os.path.join(HERE, "runs")):
+    """{(algo, column label): {seed: (mean cost, gap %)}} from <root>/<env>__<algo>__s<seed>__e<epochs>/*/search_*.jsonl"""
     cells = {}
-    for path in sorted(glob.glob(os.path.join(HERE, "runs", f"{env}__*", "*", "search_*.jsonl"))):
-        algo = os.path.basename(os.path.dirname(os.path.dirname(path))).split("__")[1]
+    for path in sorted(glob.glob(os.path.join(root, f"{env}__*", "*", "search_*.jsonl"))):
+        _, algo, seed, _ = os.path.basename(os.path.dirname(os.path.dirname(path))).split("__")
         rows = [json.loads(line) for line in open(path) if line.strip()]
         for label, mode, trajectories in COLUMNS:
             for row in rows:
                 if row["mode"] == mode and (trajectories is None or row["trajectories"] == trajectories):
-                    cells.setdefault((algo, label), []).append((row["mean_cost"], row["gap_percent"]))
+                    cells.setdefault((algo, label), {})[int(seed.lstrip("s"))] = (row["mean_cost"], row["gap_percent"])
     return cells
 
 
-for env in ("tsp20", "cvrp20"):
-    cells = load(env)
-    if not cells:
-        print(f"{env}: no evaluations yet (bash results/search_ranking/run.sh)\n")
-        continue
-    ranks = {}
-    for label, _, _ in COLUMNS:
-        means = {a: statistics.mean(c for c, _ in cells[a, label]) for a in ALGOS if (a, label) in cells}
-        ranks.update({(a, label): i + 1 for i, a in enumerate(sorted(means, key=means.get))})
-    print(f"#### {env}: test cost on the first 1,000 of Kool's test set (mean ± std over seeds; gap; rank)\n")
-    print("| algorithm | " + " | ".join(label for label, _, _ in COLUMNS) + " |")
-    print("|---|" + "---|" * len(COLUMNS))
-    for algo in ALGOS:
-        out = []
+def load(env):
+    """{(algo, column label): [(mean cost, gap %) per seed]}"""
+    return {key: list(by_seed.values()) for key, by_seed in load_by_seed(env).items()}
+
+
+def main():
+    for env in ("tsp20", "cvrp20"):
+        cells = load(env)
+        if not cells:
+            print(f"{env}: no evaluations yet (bash results/search_ranking/run.sh)\n")
+            continue
+        ranks = {}
         for label, _, _ in COLUMNS:
-            values = cells.get((algo, label))
-            if not values:
-                out.append("")
-                continue
-            costs = [c for c, _ in values]
-            std = statistics.stdev(costs) if len(costs) > 1 else float("nan")
-            gap = statistics.mean(g for _, g in values)
-            out.append(f"{statistics.mean(costs):.4f} ± {std:.4f} ({gap:.2f}%; #{ranks[algo, label]})")
-        print(f"| {algo} | " + " | ".join(out) + " |")
-    seeds = max(len(v) for v in cells.values())
-    complete = [label for label, _, _ in COLUMNS if all(len(cells.get((a, label), ())) == seeds for a in ALGOS)]
-    orders = {label: tuple(sorted(ALGOS, key=lambda a: ranks[a, label])) for label in complete}
-    if "greedy" in orders:
-        changed = [label for label in orders if orders[label] != orders["greedy"]]
-        print(f"\nGreedy order: {' < '.join(orders['greedy'])}. " + (
-            "Other orders: " + "; ".join(f"{label}: {' < '.join(orders[label])}" for label in changed) + "."
-            if changed else "The same order in every complete column."))  # fmt: skip
-    missing = [label for label, _, _ in COLUMNS if label not in complete]
-    if missing:
-        print(f"\nNot every algorithm has {seeds} seeds yet under: {', '.join(missing)} (ranks there are provisional).")
-    print()
+            means = {a: statistics.mean(c for c, _ in cells[a, label]) for a in ALGOS if (a, label) in cells}
+            ranks.update({(a, label): i + 1 for i, a in enumerate(sorted(means, key=means.get))})
+        print(f"#### {env}: test cost on the first 1,000 of Kool's test set (mean ± std over seeds; gap; rank)\n")
+        print("| algorithm | " + " | ".join(label for label, _, _ in COLUMNS) + " |")
+        print("|---|" + "---|" * len(COLUMNS))
+        for algo in ALGOS:
+            out = []
+            for label, _, _ in COLUMNS:
+                values = cells.get((algo, label))
+                if not values:
+                    out.append("")
+                    continue
+                costs = [c for c, _ in values]
+                std = statistics.stdev(costs) if len(costs) > 1 else float("nan")
+                gap = statistics.mean(g for _, g in values)
+                out.append(f"{statistics.mean(costs):.4f} ± {std:.4f} ({gap:.2f}%; #{ranks[algo, label]})")
+            print(f"| {algo} | " + " | ".join(out) + " |")
+        seeds = max(len(v) for v in cells.values())
+        complete = [label for label, _, _ in COLUMNS if all(len(cells.get((a, label), ())) == seeds for a in ALGOS)]
+        orders = {label: tuple(sorted(ALGOS, key=lambda a: ranks[a, label])) for label in complete}
+        if "greedy" in orders:
+            changed = [label for label in orders if orders[label] != orders["greedy"]]
+            print(f"\nGreedy order: {' < '.join(orders['greedy'])}. " + (
+                "Other orders: " + "; ".join(f"{label}: {' < '.join(orders[label])}" for label in changed) + "."
+                if changed else "The same order in every complete column."))  # fmt: skip
+        missing = [label for label, _, _ in COLUMNS if label not in complete]
+        if missing:
+            print(
+                f"\nNot every algorithm has {seeds} seeds yet under: {', '.join(missing)} (ranks there are provisional)."
+            )
+        print()
+
+
+if __name__ == "__main__":
+    main()
