@@ -286,7 +286,11 @@ def main():
     parser.add_argument("--scale", choices=sorted(SCALES), default="paper")
     parser.add_argument("--only", nargs="*", default=[], help="filters like algo=grpo,pomo env=tsp100 seed=42")
     parser.add_argument(
-        "--seeds", type=int, nargs="+", default=SEEDS, help="the epoch-matched runs' seeds (default: the paper's 42 123)"
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=SEEDS,
+        help="the epoch-matched runs' seeds (default: the paper's 42 123)",
     )
     parser.add_argument("--dry-run", action="store_true", help="print what would run and stop")
     parser.add_argument("--rl4co", action="store_true", help="run every script with --rl4co (the paper's RL4CO setup)")
