@@ -124,16 +124,24 @@ def test_table_puts_rl4co_and_ours_side_by_side(tmp_path):
         {"epoch": 1, "val_cost": 30.25, "kool_val_cost": 30.1, "bl_replaced": False, "bl_p_one_sided": 0.75},
     ]
     (rl4co / "epochs.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    batches = [(0, -12.0), (0, -10.0), (1, -30.5), (2, -11.0)]  # epoch 2: one batch run so far
+    (rl4co / "batches.jsonl").write_text("".join(json.dumps({"epoch": e, "reward": r}) + "\n" for e, r in batches))
     ours = tmp_path / "ours" / "tsp100__reinforce__42__1"
     writer = SummaryWriter(str(ours))
     for epoch, cost in enumerate([9.6, 9.7, 9.5]):
         writer.add_scalar("val/cost", cost, epoch)
+    for step, cost in [(50_000, 12.0), (100_000, 11.0), (150_000, 10.0)]:  # batches of 50,000: 2 in epoch 0
+        writer.add_scalar("charts/cost", cost, step)
     writer.close()
     text = table.table([("RL4CO", str(rl4co)), ("ours", str(tmp_path / "ours")), ("absent", str(tmp_path / "x"))])
     lines = text.splitlines()
-    assert lines[0] == "| epoch | RL4CO: Kool val | RL4CO: own val | RL4CO: baseline (p) | ours: Kool val |"
+    sampled = "sampled cost, mean / max (batches)"
+    assert lines[0] == (
+        f"| epoch | RL4CO: Kool val | RL4CO: own val | RL4CO: baseline (p) | RL4CO: {sampled} | ours: Kool val | "
+        f"ours: {sampled} |"
+    )
     assert lines[2:] == [
-        "| 0 | 9.457 | 9.500 | replaced (0.000) | 9.600 |",
-        "| 1 | 30.100 | 30.250 | kept (0.750) | 9.700 |",
-        "| 2 |  |  |  | 9.500 |",
+        "| 0 | 9.457 | 9.500 | replaced (0.000) | 11.00 / 12.00 (2) | 9.600 | 11.50 / 12.00 (2) |",
+        "| 1 | 30.100 | 30.250 | kept (0.750) | 30.50 / 30.50 (1) | 9.700 | 10.00 / 10.00 (1) |",
+        "| 2 |  |  |  | 11.00 / 11.00 (1) | 9.500 |  |",
     ]
