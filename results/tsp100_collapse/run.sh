@@ -44,6 +44,11 @@ state_run=$root/tsp100__reinforce__42__1797419724  # the controls: a copy of (a)
 case $name in
   train_mode_fp16 | fp16_logits_fp32 | fp32_control)
     mkdir -p "$state_run" && cp "$state" "$state_run/last.pt"
+    # best.pt so far is the epoch-0 policy (the state's best val cost): the run's end reloads best.pt
+    python -c 'import sys, torch, common; s = torch.load(sys.argv[1], weights_only=True); common.save_atomic(
+      {"model": s["model"], "args": s["args"], "script": s["script"], "epoch": 0,
+       "gradient_updates": s["loop"]["gradient_updates"], "val_cost": s["loop"]["best_val_cost"]}, sys.argv[2])' \
+      "$state" "$state_run/best.pt"
     exec python reinforce.py --resume "$state_run" --epochs 4 "${flags[@]}" ;;
 esac
 exec python reinforce.py --env tsp100 --epochs 4 --seed 42 --run-dir "$root" "${flags[@]}"
