@@ -1719,8 +1719,6 @@ def from_kool(model: dict, path: str) -> dict:
     num_loc None (the AM works at any size; a tool that needs a size asks for it). A CVRP-shaped one is
     refused: their OP and SDVRP models have the same keys and shapes (prizes would be read as demands).
     A ValueError names the file."""
-    heads, dim, _ = model["embedder.layers.0.0.module.W_query"].shape
-    layers = 1 + max(int(key.split(".")[2]) for key in model if key.startswith("embedder.layers."))
     options = os.path.join(os.path.dirname(path), "args.json")
     if os.path.exists(options):
         try:
@@ -1745,6 +1743,21 @@ def from_kool(model: dict, path: str) -> dict:
         )
     else:
         problem, size = "tsp", None
+    try:
+        ours, (heads, dim, layers) = kool_weights(model, problem)
+    except (KeyError, RuntimeError, ValueError) as error:  # a key missing or a shape that does not fit
+        raise ValueError(
+            f"{path}: looks like Kool et al.'s checkpoint but does not map onto the AM ({error})"
+        ) from None
+    env = problem if size is None else f"{problem}{size}"  # "tsp": a TSP policy of unknown training size
+    args = {"env": env, "embed_dim": dim, "n_layers": layers, "n_heads": heads}
+    return {"model": ours, "args": {**args, "normalization": "batch", "source": f"Kool et al.'s {path}"}}
+
+
+def kool_weights(model: dict, problem: str) -> tuple:
+    """Kool et al.'s state dict as ours (`from_kool`) -> (our state dict, (heads, dim, layers))."""
+    heads, dim, _ = model["embedder.layers.0.0.module.W_query"].shape
+    layers = 1 + max(int(key.split(".")[2]) for key in model if key.startswith("embedder.layers."))
     ours = {"placeholder": model["W_placeholder"]} if problem == "tsp" else {}
     renames = {"init_embed": "encoder.init_embed", "init_embed_depot": "encoder.depot_embed"}
     renames.update({"project_node_embeddings": "project_nodes", "project_fixed_context": "project_graph"})
@@ -1766,9 +1779,7 @@ def from_kool(model: dict, path: str) -> dict:
         for j in ("0", "2"):
             for leaf in ("weight", "bias"):
                 ours[f"{mine}.ff.{j}.{leaf}"] = model[f"{theirs}.2.module.{j}.{leaf}"]
-    env = problem if size is None else f"{problem}{size}"  # "tsp": a TSP policy of unknown training size
-    args = {"env": env, "embed_dim": dim, "n_layers": layers, "n_heads": heads}
-    return {"model": ours, "args": {**args, "normalization": "batch", "source": f"Kool et al.'s {path}"}}
+    return ours, (heads, dim, layers)
 
 
 def load_policy(path: str, device="cpu") -> AttentionModel:
@@ -1793,14 +1804,7 @@ def load_policy(path: str, device="cpu") -> AttentionModel:
             f"{path} is not a checkpoint of the five scripts ({type(error).__name__}: {first_sentence})"
         ) from None
     if isinstance(checkpoint, dict) and "embedder.layers.0.0.module.W_query" in checkpoint.get("model", {}):
-        try:
-            checkpoint = from_kool(checkpoint["model"], path)
-        except (KeyError, RuntimeError, ValueError) as error:
-            if isinstance(error, ValueError) and str(error).startswith(os.path.dirname(path) or path):
-                raise  # from_kool's own: it names the file (or its args.json) and what is missing
-            raise ValueError(
-                f"{path}: looks like Kool et al.'s checkpoint but does not map onto the AM ({error})"
-            ) from None
+        checkpoint = from_kool(checkpoint["model"], path)  # its ValueErrors name the file and what is wrong
     if not isinstance(checkpoint, dict) or not {"model", "args"} <= checkpoint.keys():
         found = sorted(checkpoint)[:8] if isinstance(checkpoint, dict) else type(checkpoint).__name__
         raise ValueError(f"{path} is not a checkpoint of the five scripts: expected 'model' and 'args', found {found}")
