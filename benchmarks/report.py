@@ -1,7 +1,9 @@
-"""Write report.md with the paper's Tables 1-3 and Figures 1-2 from a folder of run folders.
+"""Write report.md with the paper's Tables 1-3 (and a Table 4 of time) and Figures 1-3 from a folder of
+run folders.
 
-    python -m benchmarks.report runs/grid                  # -> runs/grid/report.md, fig1_*.png, fig2_*.png
-    python -m benchmarks.report runs/grid_cpu --out report_cpu
+    python -m benchmarks.report runs/grid                  # -> runs/grid/report.md, fig1/2/3_<env>.png
+    python -m benchmarks.report results/cpu/runs --out results/cpu
+    python -m benchmarks.report results/cpu/runs --stdout  # report.md's text on stdout, nothing written
 
 Reads every `result.json` below the folder and, for the curves, the runs' TensorBoard event files
 (`val/cost` against epochs, `val/cost_vs_updates` against gradient updates).
@@ -32,7 +34,7 @@ from collections import defaultdict
 
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from common import ArgumentParser, run_folder_holder
+from common import ArgumentParser, run_folder_holder, write_atomic
 
 ORDER = ["grpo", "p3o", "pomo", "reinforce", "ppo"]
 # "Baseline-Free Policy Optimization for NCO", Table 1 (mean, std over 2 seeds, 100 epochs, 10K greedy).
@@ -310,14 +312,23 @@ def table3(runs, envs):
     return lines
 
 
+def machines(runs):
+    """Where the runs' times come from (result.json's `machine`), in words: one machine and thread count,
+    or a warning that the times compare runs made on different ones."""
+    seen = {(m.get("cpu"), m.get("gpu"), m.get("threads")) for m in (r.get("machine") or {} for r in runs)}
+    if len(seen) != 1 or None in next(iter(seen))[::2]:
+        return "on more than one machine or thread count (or not recorded): compare them with care"
+    cpu, gpu, threads = next(iter(seen))
+    return f"on {gpu or cpu}, {threads} thread(s) per run"
+
+
 def table4(runs, envs):
     """Best validation cost reached within a share of the shortest method's training time."""
     lines = [
         "### Table 4: validation cost against wall-clock training time (best val cost reached by then, "
         "mean over seeds)",
         "",
-        "Times are the runs' own (`charts/wall_time_s`); they compare only runs "
-        "made on the same hardware, one at a time.",
+        f"Times are the runs' own (`charts/wall_time_s`), {machines(runs)}.",
         "",
         "| env | method | epochs | training minutes | by 1/4 | by 1/2 | by all of the shortest method's time |",
         "|---|---|---|---|---|---|---|",
@@ -345,6 +356,9 @@ def table4(runs, envs):
 
 
 def figures(runs, out_dir, envs):
+    """Draws fig1/2/3_<env>.png into out_dir (validation cost against epochs, gradient updates and hours)
+    where matplotlib is installed (optional), and returns the file names either way."""
+    names = [f"{figure}_{env}.png" for figure in ("fig1", "fig2", "fig3") for env in envs]
     try:
         import matplotlib
 
@@ -352,12 +366,10 @@ def figures(runs, out_dir, envs):
         import matplotlib.pyplot as plt
         import numpy as np
     except ImportError:
-        return ["(Figures skipped: `pip install matplotlib` to draw them.)"]
-    lines, colors = (
-        [],
-        {"grpo": "tab:red", "p3o": "tab:orange", "pomo": "tab:blue", "reinforce": "tab:purple", "ppo": "tab:green"},
-    )
-    names = {"epoch": "epoch", "updates": "gradient updates", "time": "hours of training"}
+        print("figures not drawn: `pip install matplotlib` to draw them", file=sys.stderr)
+        return names
+    colors = {"grpo": "tab:red", "p3o": "tab:orange", "pomo": "tab:blue", "reinforce": "tab:purple", "ppo": "tab:green"}
+    labels = {"epoch": "epoch", "updates": "gradient updates", "time": "hours of training"}
     for axis, figure in (("epoch", "fig1"), ("updates", "fig2"), ("time", "fig3")):
         for env in envs:
             fig, ax = plt.subplots(figsize=(6, 4))
@@ -383,35 +395,31 @@ def figures(runs, out_dir, envs):
                     linestyle="-" if epochs == min(r["epochs"] for r in runs) else "--",
                 )
                 ax.fill_between(x, mean - std, mean + std, color=colors.get(algo), alpha=0.2)
-            ax.set_xlabel(names[axis])
+            ax.set_xlabel(labels[axis])
             ax.set_ylabel("validation cost (greedy)")
-            ax.set_title(f"{env}: validation cost vs {names[axis]}")
+            ax.set_title(f"{env}: validation cost vs {labels[axis]}")
             ax.legend(fontsize=8)
             name = f"{figure}_{env}.png"
             fig.tight_layout()
             fig.savefig(os.path.join(out_dir, name), dpi=110)
             plt.close(fig)
-            lines.append(f"![{env} vs {axis}]({name})")
-    return lines
+    return names
 
 
 def main():
     parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("root", help="folder with the run folders (e.g. runs/grid)")
-    parser.add_argument("--out", help="output folder (default: the root)")
+    parser.add_argument("--out", help="output folder for report.md and the figures (default: the root)")
+    parser.add_argument("--stdout", action="store_true", help="print report.md's text instead; write nothing")
     opts = parser.parse_args()
     runs = load_runs(opts.root)
     if not runs:
         raise SystemExit(f"error: no result.json below {opts.root!r}: run benchmarks/grid.py first")
-    out_dir = opts.out or opts.root
-    os.makedirs(out_dir, exist_ok=True)
     base_epochs = min(r["epochs"] for r in runs)
     envs = sorted({r["env"] for r in runs}, key=env_key)
     lines1, cells = table1(runs, base_epochs, envs)
     text = [
-        f"# Report: {len(runs)} runs in {opts.root}",
-        "",
-        configuration(runs),
+        f"{len(runs)} runs in `{opts.root}`. {configuration(runs)}",
         "",
         *lines1,
         "",
@@ -420,15 +428,17 @@ def main():
         *table3(runs, envs),
         "",
         *table4(runs, envs),
-        "",
-        "### Figures",
-        "",
-        *figures(runs, out_dir, envs),
-        "",
     ]
-    with open(os.path.join(out_dir, "report.md"), "w") as f:
-        f.write("\n".join(text))
+    if opts.stdout:
+        print("\n".join(text))
+        return
+    out_dir = opts.out or opts.root
+    os.makedirs(out_dir, exist_ok=True)
+    write_atomic(os.path.join(out_dir, "report.md"), lambda f: f.write("\n".join(text) + "\n"), mode="w")
     print(f"wrote {os.path.join(out_dir, 'report.md')} ({len(runs)} runs)")
+    drawn = [name for name in figures(runs, out_dir, envs) if os.path.exists(os.path.join(out_dir, name))]
+    if drawn:
+        print(f"figures in {out_dir}: {', '.join(drawn)}")
 
 
 if __name__ == "__main__":

@@ -204,7 +204,7 @@ def fake_run(
     writer.close()
 
 
-def test_report_tables_hold_the_numbers_put_in(tmp_path, monkeypatch):
+def test_report_tables_hold_the_numbers_put_in(tmp_path, monkeypatch, capsys):
     root = str(tmp_path / "grid")
     fake_run(root, "grpo", "tsp20", 42, 4, 4.0, 3, 80, [5.0, 4.6, 4.3, 4.1])
     fake_run(root, "grpo", "tsp20", 123, 4, 4.2, 2, 80, [5.2, 4.7, 4.4, 4.5])
@@ -232,6 +232,21 @@ def test_report_tables_hold_the_numbers_put_in(tmp_path, monkeypatch):
     # 0.5, 1 and 2 h: no value yet, then the best of epoch 0 (mean of 5.0 and 5.2), then of epochs 0-1.
     assert "| tsp20 | pomo | 4 | 120.0 | 6.100 | 5.050 | 4.700 |" in report
     assert "| tsp20 | grpo | 4 | 240.0 | – | 5.100 | 4.650 |" in report
+    assert "on more than one machine or thread count (or not recorded)" in report  # fake runs record none
+    # --stdout prints the same text and writes nothing (the docs test regenerates results/cpu/report.md so)
+    os.remove(os.path.join(root, "report.md"))
+    monkeypatch.setattr(sys, "argv", ["report", root, "--stdout"])
+    capsys.readouterr()
+    report_main()
+    assert capsys.readouterr().out == report and not os.path.exists(os.path.join(root, "report.md"))
+
+
+def test_report_names_the_machine_of_its_times_or_warns():
+    machine = {"cpu": "Xeon", "gpu": None, "threads": 1}
+    runs = [{"machine": machine}, {"machine": dict(machine)}]
+    assert report_module.machines(runs) == "on Xeon, 1 thread(s) per run"
+    assert report_module.machines(runs + [{"machine": {**machine, "threads": 2}}]).startswith("on more than one")
+    assert report_module.machines([{"machine": {**machine, "gpu": "H100"}}]) == "on H100, 1 thread(s) per run"
 
 
 def test_matched_epoch_rule_takes_the_first_epoch_with_at_least_the_target_updates():

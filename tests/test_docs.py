@@ -284,6 +284,7 @@ GENERATED = {
     "results/rl4co_tsp100/table.md": ["results/rl4co_tsp100/table.py"],
     "results/cpu_bf16_quality/table.md": ["results/cpu_bf16_quality/table.py"],
     "results/grpo_vs_p3o/table.md": ["results/grpo_vs_p3o/table.py"],
+    "results/cpu/report.md": ["-m", "benchmarks.report", "results/cpu/runs", "--stdout"],
 }
 NOT_EMBEDDED = {  # generated and checked, but only linked from the docs
     "results/tsp100_collapse/paper_size/ablations.md",  # 219 lines of per-5-batch rows
@@ -291,12 +292,19 @@ NOT_EMBEDDED = {  # generated and checked, but only linked from the docs
     "results/rl4co_tsp100/table.md",  # RL4CO's own run is still in its first epoch
 }
 BLOCK = re.compile(r"^<!-- BEGIN (\S+) -->\n(.*?)^<!-- END -->$", flags=re.S | re.M)  # whole lines, not `quoted`
-# run as `python <script>` is, from the repository root, but as if matplotlib were not installed: the
-# scripts' optional figures are then not redrawn over the committed ones
-WITHOUT_MATPLOTLIB = (
-    "import os, runpy, sys; sys.modules['matplotlib'] = None; sys.argv = sys.argv[1:]; "
-    "sys.path[0] = os.path.dirname(os.path.abspath(sys.argv[0])); runpy.run_path(sys.argv[0], run_name='__main__')"
-)
+# run as `python <script>` (or `python -m <module>`) is, from the repository root, but as if matplotlib
+# were not installed: the scripts' optional figures are then not redrawn over the committed ones
+WITHOUT_MATPLOTLIB = """
+import os, runpy, sys
+sys.modules['matplotlib'] = None
+if sys.argv[1] == '-m':
+    sys.argv, sys.path[0] = sys.argv[2:], os.getcwd()
+    runpy.run_module(sys.argv[0], run_name='__main__', alter_sys=True)
+else:
+    sys.argv = sys.argv[1:]
+    sys.path[0] = os.path.dirname(os.path.abspath(sys.argv[0]))
+    runpy.run_path(sys.argv[0], run_name='__main__')
+"""
 
 
 def difference(name, expected, actual):
