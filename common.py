@@ -1,28 +1,21 @@
 """Shared core of the five training scripts: TSP/CVRP environments and the Attention Model policy.
 
-What is here (read top to bottom):
-  1. envs by name (`make_env("tsp100")`), training-instance generators, and the fixed
-     validation/test sets of Kool et al. (2019), regenerated bit for bit from their numpy seeds;
-  2. the dynamics: a small `State`, `init_state`, `step_state` (feasibility mask), `tour_cost`
-     and `check_tours` (raises on an invalid solution);
-  3. the Attention Model (Kool, van Hoof & Welling, "Attention, Learn to Solve Routing Problems!",
-     ICLR 2019): encoder, the textbook decoding step and the fast one the code runs (a test
-     compares them), and the policy API the five scripts use: `sample`, `greedy`, `score`;
-  4. the greedy evaluator;
-  5. the run machinery: arguments and resume, data parallel under torchrun, the loop state, live
-     progress, the guarded update, checkpoints, stop signals and the final test; `load_policy` reads
-     any run's checkpoint back for use on instances of any size. Losses, advantages, baselines and
-     critics live in the scripts.
+Reading guide, the sections in order:
+  1. Environments, generators, fixed datasets: `make_env`, `generate`, Kool et al.'s sets (`kool_dataset`);
+  2. Dynamics, cost, validity: `State`, `init_state`, `step_state` (feasibility mask), `tour_cost`, `check_tours`;
+  3. The Attention Model (Kool, van Hoof & Welling, ICLR 2019): the encoder, the textbook decoding step beside
+     the fast one (a test compares them), and the policy API of the five scripts: `sample`, `greedy`, `score`;
+  4. Greedy evaluation: `evaluate`;
+  5. Run machinery shared by the five scripts: arguments, resume, torchrun, progress, logging, checkpoints.
+Losses, advantages, baselines and critics live in the scripts; what only the tools use lives in benchmarks/.
 
-Conventions. An instance batch is a dict of tensors: TSP {"locs": (B, n, 2)}; CVRP
-{"locs": (B, n + 1, 2), "demand": (B, n + 1)} with node 0 the depot (demand 0) and demands divided
-by the vehicle capacity. A decoding batch holds M trajectories per instance (a GRPO group, POMO's
-starts); every per-trajectory tensor is (B, M, ...), and all M trajectories of an instance query
-one copy of its cached keys. `feasible` is True where a node may be chosen. Cost is the tour
-length (lower is better); the scripts define reward = -cost where they need one.
+Conventions. An instance batch is a dict of tensors: TSP {"locs": (B, n, 2)}; CVRP {"locs": (B, n + 1, 2),
+"demand": (B, n + 1)} with node 0 the depot (demand 0) and demands divided by the vehicle capacity. A decoding
+batch holds M trajectories per instance (a GRPO group, POMO's starts); every per-trajectory tensor is (B, M, ...),
+and all M trajectories of an instance query one copy of its cached keys. `feasible` is True where a node may be
+chosen. Cost is the tour length (lower is better); the scripts define reward = -cost where they need one.
 """
 
-import argparse
 import fcntl
 import hashlib
 import json
@@ -47,10 +40,7 @@ import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-# ---------------------------------------------------------------------------------------------
-# 1. Environments, generators, fixed datasets
-# ---------------------------------------------------------------------------------------------
-
+# == 1. Environments, generators, fixed datasets ===================================================
 # Vehicle capacity per number of customers: Kool et al. (10-100); 200 -> 80, 500 -> 100 (BQ-NCO, LEHD) follow
 # the later literature. Any other size takes the capacity of the nearest listed size (ties: the larger).
 CVRP_CAPACITY = {10: 20.0, 20: 30.0, 50: 40.0, 100: 50.0, 200: 80.0, 500: 100.0}
@@ -105,18 +95,15 @@ def _cvrp_instance(depot, customers, demand, capacity) -> dict:
 
 
 def kool_dataset(env: Env, split: str, size: int = 10_000) -> dict:
-    """The first `size` instances of Kool et al.'s fixed 10K sets ("val": seed 4321, "test": 1234).
-
-    Same legacy numpy draws in the same order as their generate_data.py, so our test costs compare
-    directly with published ones. Returned on the CPU in float32.
-    """
+    """The first `size` instances of Kool et al.'s fixed 10K sets ("val": seed 4321, "test": 1234), on the CPU in
+    float32: their generate_data.py's legacy numpy draws in the same order, so test costs compare with published."""
     seeds = {"val": 4321, "test": 1234}
     if split not in seeds:
         raise ValueError(f"unknown split {split!r}: expected one of {sorted(seeds)}")
     if not 1 <= size <= 10_000:
         raise ValueError(f"dataset size {size} is out of range: expected 1..10000 (the first K of 10K)")
-    # A local RandomState draws exactly what np.random.seed(s) + np.random.* would (the legacy
-    # Mersenne Twister), without touching numpy's global state.
+    # A local RandomState draws what np.random.seed(s) + np.random.* would (the legacy Mersenne Twister), without
+    # touching numpy's global state.
     rng = np.random.RandomState(seeds[split])
     # The draws must cover the full 10K (numpy fills arrays in order), then we take the first K.
     if env.problem == "tsp":
@@ -130,9 +117,8 @@ def kool_dataset(env: Env, split: str, size: int = 10_000) -> dict:
 
 
 def merge_minibatches(parts: list, index: list, batch_size: int) -> torch.Tensor:
-    """Per-minibatch actions (b_j, M, T_j) put back at rows index[j] of one (B, M, max T) tensor.
-    Shorter ones are padded with node 0: the CVRP depot, where a finished route idles (log-prob 0,
-    no cost); TSP trajectories all have n steps."""
+    """Per-minibatch actions (b_j, M, T_j) put back at rows index[j] of one (B, M, max T) tensor, shorter ones padded
+    with node 0: the CVRP depot, where a finished route idles (log-prob 0, no cost); TSP ones all have n steps."""
     steps = max(part.shape[-1] for part in parts)
     merged = parts[0].new_zeros(batch_size, parts[0].shape[1], steps)  # (B, M, T)
     for part, rows in zip(parts, index):
@@ -150,13 +136,9 @@ def instances_to(instance: dict, device) -> dict:
 
 
 def check_instance(env: Env, instance: dict, values: bool = True) -> None:
-    """ValueError unless `instance` is a batch of `env.problem` instances of any size, as the
-    Conventions above say: a TSP policy gets no demands, a CVRP policy gets them, coordinates are
-    2-D, and with `values`, coordinates finite and demands divided by the capacity (in [0, 1]): one host
-    sync, so `sample` and `greedy` check the values of what they are given and `encode` (which the
-    training loops call on generated instances, several times a batch) only the shapes. Coordinates
-    of any float dtype are fine (the encoder reads them in float32); demands must be float32 or float64
-    (the capacity checks use them as they are)."""
+    """ValueError unless `instance` is a batch of `env.problem` instances of any size (Conventions): a TSP policy gets
+    no demands, a CVRP one float32 or float64 demands; coordinates are 2-D. With `values`, one host sync more: finite
+    coordinates, demands in [0, 1] (`sample` and `greedy` check them; `encode`, several times a batch, does not)."""
     locs = instance.get("locs")
     if locs is None or locs.dim() != 3 or locs.shape[-1] != 2:
         shape = None if locs is None else tuple(locs.shape)
@@ -180,8 +162,8 @@ def check_instance(env: Env, instance: dict, values: bool = True) -> None:
         )
     if not values:
         return
-    # The values, in one host sync: NaN or infinite coordinates, demands not divided by the capacity
-    # or above it (a customer no route can serve would be left out of every solution).
+    # The values, in one host sync: NaN or infinite coordinates, demands not divided by the capacity or above it
+    # (a customer no route can serve would be left out of every solution).
     bad_node = ~torch.isfinite(locs).all(-1)  # (B, nodes)
     bad_demand = ~((demand >= 0) & (demand <= 1.0 + capacity_slack(demand))) if env.problem == "cvrp" else bad_node
     if bool(bad_node.any() | bad_demand.any()):
@@ -197,11 +179,7 @@ def check_instance(env: Env, instance: dict, values: bool = True) -> None:
         )
 
 
-# ---------------------------------------------------------------------------------------------
-# 2. Dynamics, cost, validity
-# ---------------------------------------------------------------------------------------------
-
-
+# == 2. Dynamics, cost, validity ===================================================================
 class State(NamedTuple):
     step: int
     first: torch.Tensor  # (B, M) first node chosen (TSP context)
@@ -213,11 +191,9 @@ class State(NamedTuple):
 
 
 def capacity_slack(demand: torch.Tensor) -> float:
-    """How far above 1 a route's load (demands divided by the capacity) may read and still be feasible.
-    Each float32 demand d/Q is rounded once (relative error <= 2^-24) and `used` adds them up in
-    float64, so a route that fills the vehicle exactly reads at most 1 + 2^-24; float64 demands, at
-    most n x 2^-53. The slack sits just above that: an overload of more than 2^-23 ~ 1.2e-7 of the
-    capacity (float64 demands: 2^-36 ~ 1.5e-11) is infeasible, whatever the capacity's size in the file's units."""
+    """How far above 1 a route's load may read and still be feasible: float32 demands d/Q are rounded once (2^-24) and
+    summed in float64, so a full route reads <= 1 + 2^-24 (float64: n x 2^-53). More than 2^-23 ~ 1.2e-7 of the
+    capacity (float64: 2^-36 ~ 1.5e-11) is an overload, whatever the capacity's size in the file."""
     return 2.0**-36 if demand.dtype == torch.float64 else 2.0**-23
 
 
@@ -237,9 +213,8 @@ def _feasible(env: Env, instance: dict, state: State) -> torch.Tensor:
     demand = instance["demand"][:, None, :]  # (B, 1, nodes)
     customer_ok = ~state.visited & (state.used[..., None] + demand <= 1.0 + capacity_slack(demand))  # float64
     customer_ok[..., 0] = False
-    # The depot is allowed unless we stand on it while some customer can still be served; once
-    # everything is delivered it is the only choice, so finished trajectories idle there with
-    # log-prob 0 and a batch of different route lengths ends together.
+    # The depot is allowed unless we stand on it while some customer can still be served; once everything is
+    # delivered it is the only choice, so finished trajectories idle there (log-prob 0) and a batch ends together.
     depot_ok = (state.last != 0) | ~customer_ok.any(-1)  # (B, M)
     return torch.cat([depot_ok[..., None], customer_ok[..., 1:]], dim=-1)
 
@@ -254,18 +229,12 @@ def step_state(env: Env, instance: dict, state: State, action: torch.Tensor) -> 
         # Returning to the depot refills the vehicle.
         used = torch.where(action == 0, 0.0, used + instance["demand"].gather(1, action))
     state = State(state.step + 1, first, action, used, visited, state.feasible, state.done)
-    if env.problem == "tsp":
-        done = visited.all(-1)
-    else:
-        done = visited[..., 1:].all(-1) & (action == 0)
+    done = visited.all(-1) if env.problem == "tsp" else visited[..., 1:].all(-1) & (action == 0)  # (B, M)
     return state._replace(feasible=_feasible(env, instance, state), done=done)
 
 
 def tour_cost(env: Env, instance: dict, actions: torch.Tensor) -> torch.Tensor:
-    """Closed tour length per trajectory; actions (B, M, T) -> cost (B, M).
-
-    CVRP: the route starts and ends at the depot; padding with the depot adds nothing.
-    """
+    """Closed tour length (B, M) of actions (B, M, T); CVRP routes start and end at the depot (padding adds nothing)."""
     locs = instance["locs"]  # (B, nodes, 2)
     if env.problem == "cvrp":
         actions = F.pad(actions, (1, 0))  # (B, M, T + 1), start at the depot
@@ -277,8 +246,7 @@ def tour_cost(env: Env, instance: dict, actions: torch.Tensor) -> torch.Tensor:
 
 def check_tours(env: Env, instance: dict, actions: torch.Tensor) -> None:
     """Raise ValueError naming the first invalid solution: actions (B, M, T) or (B, T)."""
-    if actions.dim() == 2:
-        actions = actions[:, None]
+    actions = actions[:, None] if actions.dim() == 2 else actions  # (B, M, T)
     batch, num_traj, steps = actions.shape
     nodes = instance["locs"].shape[1]
     if actions.min() < 0 or actions.max() >= nodes:
@@ -318,11 +286,7 @@ def check_tours(env: Env, instance: dict, actions: torch.Tensor) -> None:
             )
 
 
-# ---------------------------------------------------------------------------------------------
-# 3. The Attention Model
-# ---------------------------------------------------------------------------------------------
-
-
+# == 3. The Attention Model ========================================================================
 class Normalization(nn.Module):
     """Batch norm over all nodes of the batch (Kool's default) or instance norm over each instance."""
 
@@ -340,16 +304,13 @@ class Normalization(nn.Module):
 
 
 def fused_attention_is_slow(x: torch.Tensor) -> bool:
-    """bfloat16 on a CPU: SDPA's backward there is several times slower than two matmuls and a softmax
-    at our shapes (head dim 16; docs/performance.md)."""
+    """bfloat16 on a CPU: SDPA's backward is several times slower than matmuls and softmax (docs/performance.md)."""
     return x.device.type == "cpu" and x.dtype == torch.bfloat16
 
 
 def textbook_attention(q, k, v, attn_mask=None, scale=None) -> torch.Tensor:
-    """softmax(q k^T x scale + attn_mask) v per head, written out: (B, H, m, d) queries against
-    (B, H, n, d) keys and values -> (B, H, m, d); scale defaults to 1 / sqrt(d). In bfloat16 the
-    softmax stays in bfloat16: PyTorch's kernel accumulates in float32 inside, and a cast to float32
-    and back would copy the (B, H, m, n) weights twice. `attention` runs it where the fused kernel is slow."""
+    """softmax(q k^T x scale + attn_mask) v per head, written out: queries (B, H, m, d), keys and values (B, H, n, d)
+    -> (B, H, m, d); scale 1 / sqrt(d) by default. bfloat16 stays bfloat16 (the softmax accumulates in float32)."""
     scale = 1.0 / math.sqrt(q.shape[-1]) if scale is None else scale
     compat = torch.matmul(q * scale if scale != 1.0 else q, k.transpose(-1, -2))  # (B, H, m, n); q is the smaller
     if attn_mask is not None:
@@ -358,8 +319,7 @@ def textbook_attention(q, k, v, attn_mask=None, scale=None) -> torch.Tensor:
 
 
 def attention(q, k, v, attn_mask=None, scale=None) -> torch.Tensor:
-    """The same as `textbook_attention` (a test compares them). Speed: PyTorch's fused kernel (SDPA),
-    which does not store the attention weights for the backward pass, unless `fused_attention_is_slow`."""
+    """`textbook_attention` (a test compares them) by PyTorch's fused kernel, which stores no weights, unless slow."""
     if fused_attention_is_slow(q):
         return textbook_attention(q, k, v, attn_mask, scale)
     return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, scale=scale)
@@ -377,9 +337,9 @@ class EncoderLayer(nn.Module):
 
     def forward(self, x):  # (B, n, D)
         batch, n, dim = x.shape
-        # Speed: the linear layers run on the (B*n, D) token matrix, so their outputs are plain
-        # tensors, not views, and the in-place ReLU and residual adds cost autograd nothing (a
-        # linear's backward does not need its output) and allocate no fresh activation.
+        # Speed: the linear layers run on the (B*n, D) token matrix, so their outputs are plain tensors, not views,
+        # and the in-place ReLU and residual adds cost autograd nothing (a linear's backward does not need its
+        # output) and allocate no fresh activation.
         tokens = x.reshape(batch * n, dim)  # (B*n, D)
         q, k, v = self.qkv(tokens).view(batch, n, 3, self.n_heads, -1).permute(2, 0, 3, 1, 4)  # 3 x (B, H, n, d)
         heads = attention(q, k, v)  # (B, H, n, d)
@@ -389,8 +349,7 @@ class EncoderLayer(nn.Module):
 
 
 class Cache(NamedTuple):
-    """Per-instance decoder tensors, computed once from the node embeddings. The keys are stored
-    pre-scaled, the glimpse keys transposed, so a decoding step needs no copy of them."""
+    """Per-instance decoder tensors from the node embeddings, keys pre-scaled (glimpse keys transposed): no copies."""
 
     nodes: torch.Tensor  # (B, n, D) node embeddings
     graph: Optional[torch.Tensor]  # (B, 1, D) projected graph embedding (fixed context); None without one
@@ -419,9 +378,8 @@ def mean_over_decisions(per_step: torch.Tensor, decisions: torch.Tensor) -> torc
 
 
 def gumbel_max_sample(logits: torch.Tensor, feasible: torch.Tensor, exp_noise=None) -> torch.Tensor:
-    """One draw per row from softmax(logits): argmax(logits - log E), E ~ Exp(1); needs no
-    normalisation and no host sync. The mask goes on after the noise: where E is exactly 0 on an
-    infeasible node, -inf + inf would be NaN, which argmax would pick."""
+    """One draw per row from softmax(logits): argmax(logits - log E), E ~ Exp(1); no normalisation, no host sync.
+    The mask goes on after the noise: where E is 0 on an infeasible node, -inf + inf would be a NaN argmax picks."""
     if exp_noise is None:
         exp_noise = torch.empty_like(logits).exponential_()
     return (logits - exp_noise.log()).masked_fill(~feasible, float("-inf")).argmax(-1)
@@ -441,11 +399,8 @@ def pick_rows(table: torch.Tensor, idx: torch.Tensor, row_offset: torch.Tensor) 
 
 
 def glimpse_attention(query, cache: "Cache", attn_mask, fused: bool) -> torch.Tensor:
-    """Multi-head attention of the step queries (B, H, M, D/H) over the feasible nodes (attn_mask
-    (B, 1, M, n): 0 or -inf) -> (B, H, M, D/H); the cached keys are pre-scaled. Speed: the step loop
-    (a few queries per head) runs two matmuls against the pre-transposed keys, which beat the fused
-    kernel there; scoring (fused, M*T queries) takes the fused kernel, which does not store the
-    (B, H, M*T, n) attention weights for the backward pass (docs/performance.md)."""
+    """Attention of the step queries (B, H, M, D/H) over the feasible nodes (attn_mask (B, 1, M, n): 0 or -inf). Speed:
+    few queries (the step loop): two matmuls on pre-transposed keys; M*T (scoring): fused SDPA (docs/performance.md)."""
     if fused:
         key = cache.glimpse_key.transpose(2, 3)  # (B, H, n, D/H)
         if not fused_attention_is_slow(query):
@@ -468,9 +423,7 @@ class Encoder(nn.Module):
         else:
             self.depot_embed = nn.Linear(2, embed_dim)
             self.init_embed = nn.Linear(3, embed_dim)  # x, y, demand / capacity
-        self.layers = nn.ModuleList(
-            [EncoderLayer(embed_dim, n_heads, ff_hidden, normalization) for _ in range(n_layers)]
-        )
+        self.layers = nn.ModuleList(EncoderLayer(embed_dim, n_heads, ff_hidden, normalization) for _ in range(n_layers))
 
     def forward(self, instance: dict) -> torch.Tensor:
         locs = instance["locs"].float()  # float64 input (numpy's default) is read in float32
@@ -485,22 +438,17 @@ class Encoder(nn.Module):
 
 
 def fp16_round(x: torch.Tensor) -> torch.Tensor:
-    """x rounded to float16 and back: an fp16 tensor of autocast, emulated at float32 speed on any device.
-    Its gradient is the identity in float32 (a straight-through rounding), not an fp16 cast's backward: that
-    would round the gradient to fp16 without the loss scale RL4CO's fp16 run multiplies it by, and flush
-    gradients below fp16's 6e-8 to zero."""
+    """x rounded to float16 and back (an fp16 tensor of autocast, at float32 speed on any device); its gradient is the
+    identity in float32, not an fp16 cast's, which would round it without RL4CO's loss scale and flush it below 6e-8."""
     return x + (x.half().float() - x).detach()  # forward: exactly the rounded value (Sterbenz: x - r is exact)
 
 
 def rl4co_fp16_logits(product: torch.Tensor, dim: int, clip: float) -> torch.Tensor:
-    """The tanh-clipped pointer logits as RL4CO 0.7.0 computes them under CUDA fp16 autocast, from the
-    float32 product glimpse @ logit_key^T (unscaled). PointerAttention's bmm outputs fp16, and the
-    division by sqrt(D), then process_logits' tanh and x clip run in fp16, each computed in float32 and
-    rounded as CUDA's fp16 kernels do; its log-softmax is on autocast's float32 list (CPU autocast keeps
-    it in fp16: not the reference). Near 1 fp16 resolves tanh only to 2^-11, so every logit whose
-    pre-clip value exceeds ~4.51 becomes exactly +clip. Backward: each op's derivative at RL4CO's rounded
-    values, so tanh's is 1 - t^2 of the rounded t, exactly 0 where t rounded to 1 (as fp16 tanh's backward
-    gives); the gradients stay float32 (RL4CO's are fp16 at its loss scale: a 2^-11 rounding not emulated)."""
+    """The tanh-clipped pointer logits as RL4CO 0.7.0 computes them under CUDA fp16 autocast, from the float32 product
+    glimpse @ logit_key^T (unscaled): its bmm outputs fp16, then / sqrt(D), tanh and x clip round to fp16 as CUDA's
+    kernels do; log-softmax is float32. fp16 resolves tanh near 1 only to 2^-11: a pre-clip value above ~4.51 gives
+    exactly +clip. Backward: each op's derivative at the rounded values (tanh's 1 - t^2: 0 where t rounded to 1), in
+    float32 (RL4CO's gradients are fp16, loss-scaled: not emulated)."""
     pre_clip = fp16_round(fp16_round(product) / math.sqrt(dim))
     tanh = pre_clip.detach().tanh().half().float()  # the fp16 tanh's value
     tanh = tanh + (1 - tanh * tanh) * (pre_clip - pre_clip.detach())  # forward: tanh; derivative: 1 - tanh^2
@@ -508,14 +456,10 @@ def rl4co_fp16_logits(product: torch.Tensor, dim: int, clip: float) -> torch.Ten
 
 
 class LogitStats:
-    """Counts over the feasible pointer logits of the training passes (grad enabled: the scoring pass,
-    not sampling or evaluation) at the steps with a choice (two or more feasible nodes: not a forced
-    step, nor a finished CVRP trajectory waiting at the depot), logged per batch:
-    diagnostics/saturated_positive (share of those logits that are +tanh_clipping in fp16, i.e. exactly
-    +10 under --rl4co-fp16-logits, >= 9.9961 in float32), diagnostics/saturated_ties (share of those steps
-    with two or more nodes there: the policy then chooses among them almost uniformly) and
-    diagnostics/nonfinite_logits (a count of non-finite pre-tanh values of feasible nodes: under the flag,
-    fp16 overflows of the product, which tanh turns into +-10)."""
+    """Counts over the feasible logits of the training pass (grad enabled) at steps with >= 2 feasible nodes, logged per
+    batch as diagnostics/: saturated_positive (the share at +tanh_clipping in fp16: +10 under --rl4co-fp16-logits,
+    >= 9.9961 in float32), saturated_ties (the share of steps with two or more there: the policy then picks among
+    them almost uniformly), nonfinite_logits (non-finite pre-tanh values: under the flag, fp16 overflows)."""
 
     def __init__(self):
         self.counts = None
@@ -523,15 +467,9 @@ class LogitStats:
     def record(self, pre_tanh, logits, feasible, clip: float) -> None:
         choice = feasible & (feasible.sum(-1, keepdim=True) >= 2)  # (B, M, n)
         top = (logits.detach().half() == clip) & choice  # (B, M, n)
-        counts = torch.stack(
-            [
-                top.sum(),
-                choice.sum(),
-                (top.sum(-1) >= 2).sum(),  # steps with a tie at the top
-                choice.any(-1).sum(),  # steps with a choice
-                (~pre_tanh.detach().isfinite() & feasible).sum(),
-            ]
-        )
+        nonfinite = ~pre_tanh.detach().isfinite() & feasible  # (B, M, n)
+        # top and all feasible logits at a choice, steps with a tie at the top, steps with a choice, non-finite
+        counts = torch.stack([top.sum(), choice.sum(), (top.sum(-1) >= 2).sum(), choice.any(-1).sum(), nonfinite.sum()])
         self.counts = counts if self.counts is None else self.counts + counts  # no GPU sync until log()
 
     def log(self, writer, step: int) -> None:
@@ -578,16 +516,16 @@ class AttentionModel(nn.Module):
         self.project_out = nn.Linear(embed_dim, embed_dim, bias=False)
 
     def encode(self, instance: dict) -> Cache:
-        """Run the encoder and precompute the decoder's keys, values and fixed context. Instances of
-        any size: the weights do not depend on n (`check_instance` says what else must match)."""
+        """Run the encoder and precompute the decoder's keys, values and fixed context. Instances of any size: the
+        weights do not depend on n (`check_instance` says what else must match)."""
         check_instance(self.env, instance, values=False)  # shapes; sample and greedy check the values
         x = self.encoder(instance)  # (B, n, D)
         batch, n, dim = x.shape
         glimpse_key, glimpse_val, logit_key = self.project_nodes(x).chunk(3, dim=-1)  # 3 x (B, n, D)
         split_heads = lambda t: t.view(batch, n, self.n_heads, -1).transpose(1, 2)  # noqa: E731 (B, H, n, D/H)
         graph = self.project_graph(x.mean(1, keepdim=True)) if self.graph_context else None  # (B, 1, D)
-        # The step query is linear in the context's node embeddings: project every node once here,
-        # and a decoding step gathers rows instead of multiplying a (B, M, 2D) context each step.
+        # The step query is linear in the context's node embeddings: project every node once here, and a decoding
+        # step gathers rows instead of multiplying a (B, M, 2D) context each step.
         weight = self.project_step.weight  # (D, context_dim)
         if self.env.problem == "tsp":  # context [first, last]
             first_context, last_context = F.linear(x, weight[:, :dim]), F.linear(x, weight[:, dim:])  # 2 x (B, n, D)
@@ -595,24 +533,17 @@ class AttentionModel(nn.Module):
             first_context, last_context = None, F.linear(x, weight[:, :dim])  # (B, n, D)
         head_dim = dim // self.n_heads
         # Contiguous, so that each step's matmul needs no copy of the keys.
-        return Cache(
-            x,
-            graph,
-            first_context,
-            last_context,
-            (split_heads(glimpse_key).transpose(2, 3) / math.sqrt(head_dim)).contiguous(),  # (B, H, D/H, n)
-            split_heads(glimpse_val).contiguous(),  # (B, H, n, D/H)
-            # (B, n, D) float32, see logits(); unscaled under fp16_logits, which divides after the product as RL4CO does
-            logit_key.float() if self.fp16_logits else logit_key.float() / math.sqrt(dim),
-            torch.arange(0, batch * n, n, device=x.device)[:, None],
-        )  # (B, 1)
+        glimpse_key = (split_heads(glimpse_key).transpose(2, 3) / math.sqrt(head_dim)).contiguous()  # (B, H, D/H, n)
+        glimpse_val = split_heads(glimpse_val).contiguous()  # (B, H, n, D/H)
+        # float32, see logits(); unscaled under fp16_logits, which divides after the product as RL4CO does
+        logit_key = logit_key.float() if self.fp16_logits else logit_key.float() / math.sqrt(dim)  # (B, n, D)
+        row_offset = torch.arange(0, batch * n, n, device=x.device)[:, None]  # (B, 1)
+        return Cache(x, graph, first_context, last_context, glimpse_key, glimpse_val, logit_key, row_offset)
 
     # -- one decoding step for any number M of queries per instance ----------------------------
     def logits(self, cache: Cache, first, last, used, at_start, feasible, fused: bool = False):
-        """Masked, tanh-clipped logits over nodes, float32 (B, M, n); infeasible nodes are -inf.
-        All tensors are per query: first/last/used (B, M), at_start (B, M) or None (no query is at
-        the first step), feasible (B, M, n). M may be G trajectories (step loop) or G*T steps
-        (scoring, fused=True: the fused attention kernel)."""
+        """Masked, tanh-clipped logits (B, M, n) in float32, -inf where infeasible, per query: first/last/used (B, M),
+        at_start (B, M) or None (none at the first step), feasible (B, M, n); M: G trajectories or G*T steps (fused)."""
         batch, n, dim = cache.nodes.shape
         pick = lambda table, idx: pick_rows(table, idx, cache.row_offset)  # noqa: E731 (B, M, D)
         if self.env.problem == "tsp":
@@ -629,9 +560,8 @@ class AttentionModel(nn.Module):
         mask = torch.where(feasible, 0.0, float("-inf"))  # (B, M, n) float32
         glimpse = glimpse_attention(query, cache, mask[:, None].to(query.dtype), fused)  # (B, H, M, D/H)
         glimpse = self.project_out(glimpse.transpose(1, 2).reshape(batch, num_q, dim))  # (B, M, D)
-        # Single-head logits in float32 even under autocast (which would run a matmul in fp16):
-        # tanh clipping and log-softmax are where fp16 loses the small probability differences
-        # the policy gradient lives on.
+        # Single-head logits in float32 even under autocast (which would run a matmul in fp16): tanh clipping and
+        # log-softmax are where fp16 loses the small probability differences the policy gradient lives on.
         with torch.autocast(glimpse.device.type, enabled=False):
             raw = torch.matmul(glimpse.float(), cache.logit_key.transpose(1, 2))  # (B, M, n)
         if self.fp16_logits:  # RL4CO's fp16 rounding, on purpose (STYLE.md point 8's one exception)
@@ -649,10 +579,9 @@ class AttentionModel(nn.Module):
         return torch.log_softmax(logits / temperature if temperature != 1.0 else logits, dim=-1)
 
     def textbook_log_probs(self, nodes, first, last, used, at_start, feasible):
-        """The same decoding step as `log_probs`, written out from Kool et al.'s definition without
-        the cache's speed-ups (pre-projected context rows, pre-scaled and transposed keys): context
-        -> projection -> multi-head glimpse -> tanh-clipped logits -> log-softmax. Slow; the tests
-        compare the two. nodes (B, n, D) from the encoder; the other arguments as in `logits`."""
+        """`log_probs` written out from Kool et al.'s definition without the cache's speed-ups: context -> projection
+        -> multi-head glimpse -> tanh-clipped logits -> log-softmax. Slow; the tests compare the two. nodes (B, n, D)
+        from the encoder; the other arguments as in `logits`."""
         batch, n, dim = nodes.shape
         rows = lambda idx: nodes.gather(1, idx[..., None].expand(-1, -1, dim))  # noqa: E731 (B, M, D)
         if self.env.problem == "tsp":
@@ -678,9 +607,8 @@ class AttentionModel(nn.Module):
         return self.encode(instance)
 
     def sample(self, instance, num_traj=1, multistart=False, temperature=1.0, cache=None, need_log_likelihood=True):
-        """M = num_traj solutions per instance drawn from the policy at `temperature` (`decode`).
-        cache: from `encode`, to share one encoder pass with `score`; None encodes here (after
-        `check_instance` of the values)."""
+        """M = num_traj solutions per instance drawn from the policy at `temperature` (`decode`). cache: from
+        `encode`, to share one encoder pass with `score`; None encodes here (after `check_instance` of the values)."""
         cache = self.checked_encode(instance) if cache is None else cache
         return self.decode(instance, cache, "sample", num_traj, multistart, temperature, need_log_likelihood)
 
@@ -691,25 +619,11 @@ class AttentionModel(nn.Module):
 
     # -- step-by-step decoding -------------------------------------------------------------------
     def decode(
-        self,
-        instance,
-        cache,
-        decode_type="sample",
-        num_traj=1,
-        multistart=False,
-        temperature=1.0,
-        need_log_likelihood=True,
+        self, instance, cache, decode_type, num_traj=1, multistart=False, temperature=1.0, need_log_likelihood=True
     ) -> Decoded:
-        """Build M = num_traj solutions per instance with the step loop.
-
-        decode_type "sample" draws from the policy at `temperature`, "greedy" takes the argmax.
-        multistart: trajectory m starts at a forced node (TSP: node m; CVRP: customer m + 1); the
-        forced first step has log-prob 0. Since nodes are i.i.d., the first M nodes are as random
-        a choice of distinct starts as any.
-        need_log_likelihood=False returns only the actions (log_likelihood and entropy are None)
-        and skips the per-step log-softmax and entropy: for greedy evaluation, and for sampling
-        under no_grad before `score` computes them with gradients.
-        """
+        """M = num_traj solutions per instance from the step loop, "sample" (at `temperature`) or "greedy" (argmax).
+        multistart: trajectory m starts at node m (CVRP: customer m + 1; i.i.d. nodes: random distinct starts), log-prob
+        0. need_log_likelihood=False: only the actions (evaluation; sampling under no_grad before `score`)."""
         if decode_type not in ("sample", "greedy"):
             raise ValueError(f"unknown decode_type {decode_type!r}: expected 'sample' or 'greedy'")
         env = self.env
@@ -750,8 +664,8 @@ class AttentionModel(nn.Module):
                 log_likelihood = log_likelihood + log_p_action
                 entropy.append(step_entropy)
                 decisions.append(step_decision)
-            # The CVRP done check syncs with the device: test it only once a finish is possible and,
-            # on a GPU, every 8th step (idle depot steps after the finish cost nothing but time).
+            # The CVRP done check syncs with the device: test it only once a finish is possible and, on a GPU, every
+            # 8th step (idle depot steps after the finish cost nothing but time).
             if env.problem == "cvrp" and t >= num_loc and (t - num_loc) % done_check_every == 0:
                 if bool(state.done.all()):
                     break
@@ -761,12 +675,8 @@ class AttentionModel(nn.Module):
 
     # -- parallel scoring of given actions ------------------------------------------------------
     def score(self, instance: dict, actions: torch.Tensor, multistart=False, temperature=1.0, cache=None) -> Decoded:
-        """Log-likelihood (B, M), per-step entropy and decisions (B, M, T) of given actions (B, M, T).
-
-        Every step's context and mask follow from the actions, so the dynamics are replayed
-        without the model and all M*T decoding steps are scored in one batched pass. Returns the
-        same values as `decode` gave when it produced these actions (to float32 rounding).
-        """
+        """Log-likelihood (B, M), per-step entropy and decisions (B, M, T) of given actions (B, M, T), all M*T steps
+        in one batched pass (the dynamics replayed without the model): the values `decode` gave, to float32 rounding."""
         env, cache = self.env, self.encode(instance) if cache is None else cache
         batch, num_traj, steps = actions.shape
         state = init_state(env, instance, num_traj)
@@ -790,16 +700,10 @@ class AttentionModel(nn.Module):
         return Decoded(actions, log_p_actions.sum(-1), entropy, decisions)
 
 
-# ---------------------------------------------------------------------------------------------
-# 4. Greedy evaluation
-# ---------------------------------------------------------------------------------------------
-
-
+# == 4. Greedy evaluation ==========================================================================
 def dihedral8(instance: dict) -> dict:
-    """The 8 symmetries of the unit square applied to every instance: (8 * B, ...), transform-major.
-
-    They are isometries, so a tour has the same length on all 8; the policy sees 8 different inputs.
-    """
+    """The 8 symmetries of the unit square applied to every instance: (8 * B, ...), transform-major. They are
+    isometries, so a tour has the same length on all 8; the policy sees 8 different inputs."""
     x, y = instance["locs"][..., :1], instance["locs"][..., 1:]
     variants = [(x, y), (y, x), (1 - x, y), (y, 1 - x), (x, 1 - y), (1 - y, x), (1 - x, 1 - y), (1 - y, 1 - x)]
     out = {"locs": torch.cat([torch.cat(v, dim=-1) for v in variants], dim=0)}  # (8B, n, 2)
@@ -809,12 +713,8 @@ def dihedral8(instance: dict) -> dict:
 
 
 def evaluate(policy, instances: dict, batch_size=1024, device=None, num_starts=0, amp_dtype=None, augment=False):
-    """Greedy cost per instance (CPU tensor, float32), checking every solution with `check_tours`.
-
-    num_starts > 0: multi-start greedy (POMO), the best of that many forced starts per instance.
-    augment: greedy on the 8 dihedral transforms of each instance (`dihedral8`), the best.
-    The policy runs in eval mode (batch-norm running statistics) and gets its mode back after.
-    """
+    """Greedy cost per instance (CPU float32), every solution checked (`check_tours`), in eval mode. num_starts > 0:
+    the best of that many forced starts (POMO); augment: the best over the 8 transforms of `dihedral8`."""
     device = torch.device(device) if device is not None else next(policy.parameters()).device
     was_training = policy.training
     policy.eval()
@@ -848,22 +748,11 @@ def evaluate(policy, instances: dict, batch_size=1024, device=None, num_starts=0
     return costs
 
 
-# ---------------------------------------------------------------------------------------------
-# 5. Run machinery shared by the five scripts
-# ---------------------------------------------------------------------------------------------
-
-
+# == 5. Run machinery shared by the five scripts ===================================================
 def fail(message: str):
     """Bad input: one line on stderr, exit status 2, before any work."""
     print(f"error: {message}", file=sys.stderr)
     sys.exit(2)
-
-
-class ArgumentParser(argparse.ArgumentParser):
-    """argparse for the tools in benchmarks/: bad input is one line and exit 2 (`fail`), as in the scripts."""
-
-    def error(self, message):
-        fail(f"{self.prog}: {message}")
 
 
 def check_args(args, names, ok, expected: str) -> None:
@@ -923,10 +812,8 @@ def matmul_seconds(dtype: torch.dtype, size: int) -> float:
 
 
 def bf16_emulation_note(size: int = 256) -> Optional[str]:
-    """None where the CPU multiplies bf16 in hardware; else the start line of a bf16 run: bf16 is emulated here,
-    and how much slower, measured now on this CPU (a constant would be another CPU's): 6 small matmuls, a
-    fraction of a second even emulated. Also None where bf16 is measured at most 2x fp32's time: a torch too
-    old to name the CPU's units (before ~2.4) says "none" on a CPU that has them."""
+    """A bf16 run's start line where this CPU emulates bf16: how much slower, measured now (6 small matmuls). None where
+    it has bf16 units, or bf16 takes at most 2x fp32's time (a torch before ~2.4 does not see the units)."""
     if bf16_matrix_units():
         return None
     ratio = matmul_seconds(torch.bfloat16, size) / matmul_seconds(torch.float32, size)
@@ -973,11 +860,8 @@ POSITIVE_INT_ARGS += ["max_consecutive_skips"]
 
 
 def parse_args(Args, script_file: str, keep: tuple = ()):
-    """tyro.cli(Args), the --resume merge and the checks all five scripts share -> (args, Run).
-
-    --resume: the run's saved flags are the defaults and flags given now override them (e.g.
-    --epochs); RESUME_KEEPS + keep must not change. Bad input exits 2 with one message.
-    """
+    """tyro.cli(Args), the --resume merge and the checks all five scripts share -> (args, Run). --resume: the saved
+    flags are the defaults, flags given now win (e.g. --epochs), RESUME_KEEPS + keep stay. Bad input exits 2."""
     script = os.path.basename(script_file)
     args, resumed = tyro.cli(Args), None
     if args.resume:
@@ -1018,8 +902,7 @@ def parse_args(Args, script_file: str, keep: tuple = ()):
     if device.type == "cpu" and amp_dtype == torch.bfloat16 and rank == 0 and (note := bf16_emulation_note()):
         print(note)  # the run goes on: a user may want bf16's numerics, at any speed
     args.eval_batch_size = args.eval_batch_size or (1024 if device.type == "cuda" else 128)
-    if not 0 <= args.seed < 2**32:  # numpy's seed range
-        fail(f"--seed {args.seed} is invalid: expected an integer in 0..{2**32 - 1}")
+    check_args(args, ["seed"], lambda v: 0 <= v < 2**32, f"an integer in 0..{2**32 - 1}")  # numpy's seed range
     if args.track:
         try:
             import wandb  # noqa: F401 (optional: only --track needs it)
@@ -1039,8 +922,7 @@ def parse_args(Args, script_file: str, keep: tuple = ()):
             f"--lr-milestones {' '.join(map(str, milestones))} / --lr-gamma {args.lr_gamma} are invalid: expected "
             "increasing epochs >= 1 and a gamma > 0"
         )
-    if not args.weight_decay >= 0:
-        fail(f"--weight-decay {args.weight_decay} is invalid: expected a number >= 0")
+    check_args(args, ["weight_decay"], lambda v: v >= 0, "a number >= 0")
     if not args.lr >= 0 or not args.max_grad_norm > 0:
         fail(
             f"--lr {args.lr} / --max-grad-norm {args.max_grad_norm} are invalid: expected lr >= 0 and max-grad-norm > 0"
@@ -1068,9 +950,8 @@ def flag_text(name: str, value) -> str:
 
 
 def apply_rl4co(args, run: "Run", **implied) -> None:
-    """--rl4co: set the flags it implies and print them, except those named on the command line, so
-    that `--rl4co --no-rl4co-clip-scaled-gradients` is RL4CO's set-up without that one part. A resumed
-    --rl4co run keeps its saved values (they already carry the choice made at its start)."""
+    """--rl4co: set and print the flags it implies, except those named on the command line (`--rl4co
+    --no-rl4co-clip-scaled-gradients` is RL4CO's set-up without that part). A resumed run keeps its saved values."""
     if not args.rl4co:
         return
     if run.resumed is not None and not run.resumed["args"].get("rl4co"):
@@ -1087,9 +968,8 @@ def apply_rl4co(args, run: "Run", **implied) -> None:
 
 
 def set_lr_and_weight_decay(optimizer, args, epoch: int) -> None:
-    """lr x gamma^(milestones passed) for the epoch: MultiStepLR stepped once per epoch, written as a
-    function of the epoch, so a resumed run continues on the schedule with nothing extra saved; and
-    --weight-decay, which a resumed optimizer state would otherwise reset to the saved value."""
+    """lr x gamma^(milestones passed): MultiStepLR stepped per epoch, as a function of the epoch, so a resumed run stays
+    on the schedule with nothing saved; and --weight-decay, which a resumed optimizer state would reset."""
     lr = args.lr * args.lr_gamma ** sum(epoch >= milestone for milestone in args.lr_milestones)
     for group in optimizer.param_groups:
         group["lr"], group["weight_decay"] = lr, args.weight_decay
@@ -1110,12 +990,10 @@ def minibatch_count(args, world: int = 1) -> int:
     return k
 
 
-# -- data parallel (torchrun --nproc-per-node K <script>.py ...) --------------------------------
-# Every rank draws the same global batch from the same generator and trains on its own shard of
-# instances (a GRPO group or P3O pair stays on one rank); the gradients are averaged over the ranks
-# before the clip, so every rank takes the same step and the update is counted once. Rank 0 alone
-# logs and writes checkpoints; validation and test split their instances over the ranks. Batch norm
-# normalizes over each rank's shard (its statistics are per rank; instance norm is unaffected).
+# -- data parallel (torchrun --nproc-per-node K <script>.py ...): every rank draws the same global batch from the
+# same generator and trains on its own shard (a GRPO group or P3O pair stays on one rank); the gradients are averaged
+# before the clip, so every rank takes the same step, counted once. Rank 0 alone logs and writes checkpoints;
+# validation and test split their instances over the ranks; batch norm normalizes over each rank's shard.
 
 
 def init_distributed(device: torch.device):
@@ -1128,17 +1006,15 @@ def init_distributed(device: torch.device):
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     rank = dist.get_rank()
     if device.type == "cuda":
-        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-        if local_rank >= torch.cuda.device_count() > 1:
+        local_rank, visible = int(os.environ.get("LOCAL_RANK", "0")), torch.cuda.device_count()
+        if local_rank >= visible > 1:
             fail(
-                f"rank {rank}: LOCAL_RANK {local_rank} but only {torch.cuda.device_count()} CUDA devices are visible: "
+                f"rank {rank}: LOCAL_RANK {local_rank} but only {visible} CUDA devices are visible: "
                 "start at most one process per visible GPU"
             )
-        if local_rank >= torch.cuda.device_count():  # a launcher that shows each task only its own GPU
+        if local_rank >= visible:  # a launcher that shows each task only its own GPU
             print(
-                f"rank {rank}: LOCAL_RANK {local_rank} but {torch.cuda.device_count()} CUDA device(s) visible: "
-                "using cuda:0",
-                flush=True,
+                f"rank {rank}: LOCAL_RANK {local_rank} but {visible} CUDA device(s) visible: using cuda:0", flush=True
             )
             local_rank = 0
         device = torch.device("cuda", local_rank)
@@ -1244,11 +1120,8 @@ def duration(seconds: float) -> str:
 
 
 class Progress:
-    """Live progress of a long pass: a line every `every_s` seconds, and at each tenth of the pass
-    when `min_gap_s` have passed since the last line (short passes stay quiet): step i/N, ms per
-    step, the latest cost, the ETA of the pass and, with `after` more steps of the same kind to come
-    (a run's later epochs), the ETA of those too. `done`: steps already done before this session.
-    Lines go to stdout, or to `file` (the tools in benchmarks/ keep their stdout for results)."""
+    """Live progress: a line every `every_s` seconds and at each tenth of the pass `min_gap_s` after the last: step
+    i/N, ms/step, cost, ETA, and that of `after` more steps; `done`: steps before this session; `file`: not stdout."""
 
     def __init__(self, label: str, total: int, done: int = 0, after: int = 0, every_s=30.0, min_gap_s=5.0, file=None):
         self.label, self.total, self.first_done, self.after, self.file = label, total, done, after, file
@@ -1259,9 +1132,8 @@ class Progress:
     def update(self, done: int, cost: float, unit: str = "batch") -> None:
         now = time.time()
         since_line, tenth = now - self.last_line, 10 * done // max(self.total, 1)
-        if done >= self.total or not (
-            since_line >= self.every_s or (tenth >= self.next_tenth and since_line >= self.min_gap_s)
-        ):
+        due = since_line >= self.every_s or (tenth >= self.next_tenth and since_line >= self.min_gap_s)
+        if done >= self.total or not due:
             return  # the end of the pass has its own summary line
         self.last_line, self.next_tenth = now, tenth + 1
         per_step = (now - self.start) / max(done - self.first_done, 1)
@@ -1298,8 +1170,7 @@ def set_generator_state(generator: torch.Generator, state: torch.Tensor, reseed:
 
 
 def set_rng_state(state: dict, generator: torch.Generator, reseed: int) -> list:
-    """Every random state of `rng_state` back; the ones that cannot move to this machine are seeded
-    from `reseed` instead. Returns what was re-seeded, for the resume line."""
+    """Every random state of `rng_state` back, those that cannot move seeded from `reseed`; returns the re-seeded."""
     random.setstate(state["python"])
     kind, keys, pos, has_gauss, gauss = state["numpy"]
     np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, gauss))
@@ -1321,9 +1192,8 @@ def set_rng_state(state: dict, generator: torch.Generator, reseed: int) -> list:
 
 
 def resume_seed(run: "Run") -> int:
-    """The seed of a resumed run's random states that cannot move to this machine: from the run's
-    seed and where it stands (epoch, batch), so the same resume draws the same numbers. A hash, not a
-    linear mix (which sends two positions to one seed) nor Python's hash() (which differs by process)."""
+    """The seed of a resumed run's random states that cannot move here, from its seed, epoch and batch (the same resume
+    draws the same numbers): a hash, not a linear mix (two positions, one seed) nor hash() (differs by process)."""
     loop = run.resumed["loop"]
     position = f"{run.resumed['args']['seed']} {loop['epoch']} {loop['batch']}".encode()
     return int.from_bytes(hashlib.blake2b(position, digest_size=8).digest(), "little") % 2**63
@@ -1335,9 +1205,8 @@ def hardware(run: "Run") -> dict:
 
 
 def machine_info(device=None, cpuinfo: str = "/proc/cpuinfo") -> dict:
-    """What a measurement ran on, in each row the tools write and in result.json: the CPU model (Linux's
-    /proc/cpuinfo "model name", else platform's name for it), the GPU's name where `device` is CUDA (else
-    None), the torch version, torch's threads and the logical CPUs."""
+    """What a measurement ran on, in result.json and each row the tools write: the CPU model (/proc/cpuinfo's "model
+    name", else platform's), the GPU's name where `device` is CUDA, the torch version, its threads, logical CPUs."""
     try:
         with open(cpuinfo) as f:
             models = [line.partition(":")[2].strip() for line in f if line.startswith("model name")]
@@ -1368,9 +1237,8 @@ def try_lock(lock) -> Optional[str]:
 
 
 def lock_run_folder(run: Run) -> None:
-    """One process per run folder: an exclusive fcntl.flock on <run>/run.lock, held until the run ends.
-    A second process (new or --resume) exits 2 naming the holder. The kernel drops the lock with its
-    process, so a run killed by SIGKILL resumes."""
+    """One process per run folder: an exclusive fcntl.flock on <run>/run.lock, held until the run ends. A second
+    process (new or --resume) exits 2 naming the holder. The kernel drops the lock with its process (SIGKILL too)."""
     key = os.path.realpath(run.path)
     if key in _held_locks or run.rank > 0:  # held already (a test runs scripts in process); torchrun: rank 0's
         return
@@ -1393,24 +1261,10 @@ def unlock_run_folder(run: Run) -> None:
         lock.close()  # closing the file drops the flock
 
 
-def run_folder_holder(path: str) -> Optional[str]:
-    """The process id that holds the run folder's lock (a live run), or None (nobody: done, stopped
-    or killed). For the grid and the report."""
-    if not os.path.exists(os.path.join(path, LOCK_FILE)):
-        return None
-    with open(os.path.join(path, LOCK_FILE), "a+") as lock:
-        return try_lock(lock)  # closing the file drops a lock taken here
-
-
 def restore(run: Run, generator: torch.Generator, optimizer, scaler, **modules) -> LoopState:
-    """A new run: a fresh LoopState. A resumed one: each module (model=policy, critic=...) from its
-    key in last.pt, the optimizer, the scaler, every random state and the loop state. Under torchrun
-    ranks > 0 then reseed their sampling noise (the instance generator stays rank 0's, shared).
-
-    A run may resume on other hardware (a requeue on another node, a laptop run finished on a GPU):
-    the GradScaler state is restored only where both runs use fp16 (a new fp16 run starts at the
-    initial scale), and random states that cannot move are re-seeded (`resume_seed`). One line says
-    what changed."""
+    """A new run: a fresh LoopState. A resumed one: each module (model=policy, critic=...), the optimizer, the scaler,
+    every random state and the loop state from last.pt (ranks > 0 reseed their sampling noise). On other hardware the
+    GradScaler state is kept only fp16 to fp16, states that cannot move are re-seeded, and one line says so."""
     loop = LoopState()
     if run.resumed is not None:
         for key, module in modules.items():
@@ -1429,9 +1283,7 @@ def restore(run: Run, generator: torch.Generator, optimizer, scaler, **modules) 
         loop = LoopState(**run.resumed["loop"])
         saved, here = run.resumed.get("hardware"), hardware(run)
         if changes or (saved is not None and saved != here):
-            before = (
-                "" if saved is None else f"saved on {saved['device']}, {saved['precision']}, {saved['world']} rank(s); "
-            )
+            before = f"saved on {saved['device']}, {saved['precision']}, {saved['world']} rank(s); " if saved else ""
             print(
                 f"resume on {here['device']}, {here['precision']}, {here['world']} rank(s) ({before}"
                 f"{'; '.join(changes) or 'nothing else changes'})",
@@ -1443,8 +1295,7 @@ def restore(run: Run, generator: torch.Generator, optimizer, scaler, **modules) 
 
 
 class RunWriter(SummaryWriter):
-    """TensorBoard's SummaryWriter, except that a failed log write (a full disk, a vanished folder)
-    stops the run with the same one-line message as a failed checkpoint, not a traceback."""
+    """SummaryWriter whose failed write (a full disk, a gone folder) stops the run with one line, as a checkpoint's."""
 
     def __init__(self, run: Run, **kwargs):
         super().__init__(run.path, **kwargs)
@@ -1515,10 +1366,8 @@ def install_stop_handlers() -> list:
             return
         first.append(time.time())
         received.append(signum)
-        print(
-            f"{signal.Signals(signum).name} received: stopping after this batch (send again to stop at once)",
-            flush=True,
-        )
+        name = signal.Signals(signum).name
+        print(f"{name} received: stopping after this batch (send again to stop at once)", flush=True)
 
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
@@ -1555,6 +1404,12 @@ def weights_snapshot(parameters) -> list:
     return [p.detach().clone() for p in parameters]
 
 
+def log_scalars(writer, scalars: dict, step: int) -> None:
+    """One TensorBoard scalar per key of `scalars` ({"charts/cost": 5.71, ...}), all at `step`."""
+    for key, value in scalars.items():
+        writer.add_scalar(key, value, step)
+
+
 def log_step_size(writer, scaler, parameters, before: list, step: int) -> None:
     """charts/update_norm: the L2 norm of the weights' change over the batch's updates (since
     `weights_snapshot`), the step size in any precision; charts/loss_scale under fp16."""
@@ -1580,10 +1435,9 @@ def check_loss_scale(scaler, scaler_skips: int, where: str) -> None:
 
 
 def update_is_finite(loss, grad_norm, scaler, loop: LoopState, max_in_a_row: int, epoch: int, batch: int) -> bool:
-    """True when the loss and the gradient are finite: the caller steps. Otherwise the update is
-    skipped instead of poisoning the weights, and counted. Under fp16 a finite loss with non-finite
-    gradients is an overflow (the GradScaler halves its scale), fatal once the scale has collapsed;
-    anything else is a skipped update, fatal after max_in_a_row in a row. One host sync."""
+    """True when the loss and the gradient are finite: the caller steps; else the update is skipped (not poisoning the
+    weights) and counted. fp16: a finite loss with non-finite gradients is an overflow (the GradScaler halves its
+    scale), fatal once the scale collapsed; else a skipped update, fatal after max_in_a_row in a row. One host sync."""
     loss_ok = torch.isfinite(loss)
     if distributed():  # torchrun: decide together (the gradient is shared, each rank's loss is its own)
         loss_ok = loss_ok.float()
@@ -1662,8 +1516,7 @@ def write_or_stop(run: Run, writer: SummaryWriter, path: str, write) -> None:
 
 
 def save_last(run: Run, args, loop: LoopState, generator, optimizer, scaler, writer, **state_dicts) -> None:
-    """last.pt: everything a resumed run needs to continue where this one stands (state_dicts:
-    model=..., and a script's own parts), written atomically; a failed write stops the run."""
+    """last.pt: what a resumed run needs (state_dicts: model=..., a script's own), written atomically or stops."""
     path = os.path.join(run.path, "last.pt")
     checkpoint = {
         **state_dicts,
@@ -1684,8 +1537,7 @@ def save_last(run: Run, args, loop: LoopState, generator, optimizer, scaler, wri
 
 
 def save_best(run: Run, args, loop: LoopState, writer, **state_dicts) -> None:
-    """best.pt: the weights (state_dicts) at the best validation cost so far, written atomically;
-    a failed write stops the run."""
+    """best.pt: the weights (state_dicts) at the best validation cost so far, written atomically (or the run stops)."""
     path = os.path.join(run.path, "best.pt")
     checkpoint = {
         **state_dicts,
@@ -1707,123 +1559,6 @@ def load_best(run: Run, args, **kwargs):
     policy = build_policy(run.env, args, **kwargs)
     policy.load_state_dict(best["model"])
     return policy.to(run.device), best
-
-
-def from_kool(model: dict, path: str) -> dict:
-    """A checkpoint of Kool et al.'s code (`epoch-99.pt` of wouterkool/attention-learn-to-route, known by
-    its keys) as one of ours: {"model": our state dict, "args": ...}. The architecture is the same;
-    their attention keeps per-head weights, W_query/W_key/W_val (H, D, D/H) and W_out (H, D/H, D),
-    where ours has one (3D, D) qkv linear and one (D, D) output linear. The problem and the training
-    size come from the args.json beside the file (their run's options), never from a guess. Without it a
-    TSP-shaped model (the only one of theirs with a placeholder) loads with its size unknown: env "tsp",
-    num_loc None (the AM works at any size; a tool that needs a size asks for it). A CVRP-shaped one is
-    refused: their OP and SDVRP models have the same keys and shapes (prizes would be read as demands).
-    A ValueError names the file."""
-    options = os.path.join(os.path.dirname(path), "args.json")
-    if os.path.exists(options):
-        try:
-            with open(options) as f:
-                kool_args = json.load(f)
-            problem = kool_args["problem"]
-            size = kool_args["graph_size"] if problem == "cvrp" else kool_args.get("graph_size")  # CVRP: the capacity
-            size = None if size is None else int(size)
-        except (OSError, ValueError, KeyError, TypeError) as error:  # JSONDecodeError is a ValueError
-            raise ValueError(
-                f"{options}: cannot read it ({type(error).__name__}: {error}); expected Kool et al.'s run options "
-                "with 'problem' and 'graph_size'"
-            ) from None
-        if problem not in ("tsp", "cvrp"):
-            raise ValueError(
-                f"{path}: a model of Kool et al.'s for problem {problem!r} (its args.json): expected tsp or cvrp"
-            )
-    elif "init_embed_depot.weight" in model:
-        raise ValueError(
-            f"{path}: a CVRP-shaped model of Kool et al.'s without its args.json, which names its problem (their OP "
-            "and SDVRP models have the same weights): put the args.json of its run beside it"
-        )
-    else:
-        problem, size = "tsp", None
-    try:
-        ours, (heads, dim, layers) = kool_weights(model, problem)
-    except (KeyError, RuntimeError, ValueError) as error:  # a key missing or a shape that does not fit
-        raise ValueError(
-            f"{path}: looks like Kool et al.'s checkpoint but does not map onto the AM ({error})"
-        ) from None
-    env = problem if size is None else f"{problem}{size}"  # "tsp": a TSP policy of unknown training size
-    args = {"env": env, "embed_dim": dim, "n_layers": layers, "n_heads": heads}
-    return {"model": ours, "args": {**args, "normalization": "batch", "source": f"Kool et al.'s {path}"}}
-
-
-def kool_weights(model: dict, problem: str) -> tuple:
-    """Kool et al.'s state dict as ours (`from_kool`) -> (our state dict, (heads, dim, layers))."""
-    heads, dim, _ = model["embedder.layers.0.0.module.W_query"].shape
-    layers = 1 + max(int(key.split(".")[2]) for key in model if key.startswith("embedder.layers."))
-    ours = {"placeholder": model["W_placeholder"]} if problem == "tsp" else {}
-    renames = {"init_embed": "encoder.init_embed", "init_embed_depot": "encoder.depot_embed"}
-    renames.update({"project_node_embeddings": "project_nodes", "project_fixed_context": "project_graph"})
-    renames.update({"project_step_context": "project_step", "project_out": "project_out"})
-    for key, value in model.items():
-        module, _, leaf = key.rpartition(".")
-        if module in renames:
-            ours[f"{renames[module]}.{leaf}"] = value
-    for i in range(layers):
-        theirs, mine = f"embedder.layers.{i}", f"encoder.layers.{i}"
-        per_head = [model[f"{theirs}.0.module.W_{name}"] for name in ("query", "key", "val")]  # 3 x (H, D, D/H)
-        ours[f"{mine}.qkv.weight"] = torch.cat([w.permute(0, 2, 1).reshape(dim, dim) for w in per_head])  # (3D, D)
-        ours[f"{mine}.out.weight"] = model[f"{theirs}.0.module.W_out"].reshape(dim, dim).t()  # (D, H*D/H)
-        for theirs_norm, mine_norm in (("1", "norm1"), ("3", "norm2")):
-            for leaf in ("weight", "bias", "running_mean", "running_var", "num_batches_tracked"):
-                ours[f"{mine}.{mine_norm}.norm.{leaf}"] = model.get(
-                    f"{theirs}.{theirs_norm}.normalizer.{leaf}", torch.tensor(0)
-                )
-        for j in ("0", "2"):
-            for leaf in ("weight", "bias"):
-                ours[f"{mine}.ff.{j}.{leaf}"] = model[f"{theirs}.2.module.{j}.{leaf}"]
-    return ours, (heads, dim, layers)
-
-
-def load_policy(path: str, device="cpu") -> AttentionModel:
-    """The policy of a best.pt or last.pt of any of the five scripts, or of Kool et al.'s pretrained
-    `epoch-99.pt` files (`from_kool`), in eval mode on `device`.
-
-    It solves instances of any size of its problem: the AM's weights do not depend on n, so a tsp50
-    checkpoint takes tsp100 instances (the size comes from each batch). For example
-        policy = load_policy("checkpoints/tsp50/best.pt")
-        with torch.inference_mode():
-            tours = policy.greedy({"locs": torch.rand(8, 100, 2)}).actions  # (8, 1, 100)
-    A file that is not such a checkpoint is a ValueError naming it. The file is read with torch's
-    restricted unpickler (weights_only): tensors and plain containers, no code.
-    """
-    if not os.path.isfile(path):
-        raise ValueError(f"checkpoint {path!r} is not a file: expected the best.pt or last.pt of a run")
-    try:
-        checkpoint = torch.load(path, map_location=device, weights_only=True)
-    except Exception as error:  # not a torch file, truncated, or holding more than tensors
-        first_sentence = (str(error).strip().splitlines() or [""])[0].split(". ")[0]
-        raise ValueError(
-            f"{path} is not a checkpoint of the five scripts ({type(error).__name__}: {first_sentence})"
-        ) from None
-    if isinstance(checkpoint, dict) and "embedder.layers.0.0.module.W_query" in checkpoint.get("model", {}):
-        checkpoint = from_kool(checkpoint["model"], path)  # its ValueErrors name the file and what is wrong
-    if not isinstance(checkpoint, dict) or not {"model", "args"} <= checkpoint.keys():
-        found = sorted(checkpoint)[:8] if isinstance(checkpoint, dict) else type(checkpoint).__name__
-        raise ValueError(f"{path} is not a checkpoint of the five scripts: expected 'model' and 'args', found {found}")
-    args = checkpoint["args"]
-    try:
-        policy = AttentionModel(
-            # "tsp": Kool et al.'s TSP model without its args.json, its training size unknown (None)
-            Env("tsp", "tsp", None) if args["env"] == "tsp" else make_env(args["env"]),
-            args["embed_dim"],
-            args["n_layers"],
-            args["n_heads"],
-            normalization=args["normalization"],
-            graph_context=args.get("graph_context", True),
-        )
-        policy.load_state_dict(checkpoint["model"])
-    except (KeyError, RuntimeError, ValueError) as error:
-        first_line = str(error).strip().splitlines()[0]
-        raise ValueError(f"{path}: the weights do not fit the model its args describe ({first_line})") from None
-    return policy.to(device).eval()
 
 
 def finish_run(run: Run, args, loop: LoopState, writer: SummaryWriter, best: dict, test_cost: float, **more) -> None:

@@ -29,7 +29,7 @@ import torch
 
 from common import Progress, evaluate, generate, kool_dataset, mean_over_decisions, tour_cost
 from common import backward_and_clip, build_policy, fail, finish_run, install_stop_handlers, load_best, lock_run_folder
-from common import open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
+from common import log_scalars, open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
 from common import apply_rl4co, log_step_size, set_lr_and_weight_decay, shard, stop_requested, weights_snapshot
 
 
@@ -169,12 +169,10 @@ if __name__ == "__main__":
     # A resumed run takes the weights, the optimizer, every random state and the loop state from last.pt.
     loop = restore(run, generator, optimizer, scaler, model=policy)
     writer = open_writer(run, args, loop)
-    stop_signals = install_stop_handlers()
+    stop_signals = install_stop_handlers()  # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
 
     def save_checkpoint():  # last.pt: everything a resumed run needs to continue where this one stands
         save_last(run, args, loop, generator, optimizer, scaler, writer, model=policy.state_dict())
-
-    # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
 
     for epoch in range(loop.epoch, args.epochs):
         set_lr_and_weight_decay(optimizer, args, epoch)  # the epoch's lr (--lr-milestones), exact on resume
@@ -219,21 +217,22 @@ if __name__ == "__main__":
 
             # LOGGING (the .item() calls sync with the GPU once per batch)
             loop.epoch_costs.append(cost.mean().item())
-            writer.add_scalar("charts/cost", loop.epoch_costs[-1], loop.instances)
-            writer.add_scalar("charts/gradient_updates", loop.gradient_updates, loop.instances)
-            writer.add_scalar("charts/skipped_updates", loop.skipped_updates, loop.instances)
-            writer.add_scalar("charts/scaler_skips", loop.scaler_skips, loop.instances)
-            writer.add_scalar("charts/instances", loop.instances, loop.instances)
-            log_step_size(writer, scaler, policy.parameters(), before, loop.instances)
-            writer.add_scalar("charts/temperature", 1.0, loop.instances)
-            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], loop.instances)
-            writer.add_scalar("charts/SPS", loop.instances / loop.wall_time(), loop.instances)
-            writer.add_scalar("losses/policy_loss", loss.item(), loop.instances)
-            writer.add_scalar("losses/grad_norm", grad_norm.item(), loop.instances)
-            writer.add_scalar("losses/advantage_std", advantage.std().item(), loop.instances)
-            writer.add_scalar(
-                "losses/entropy", mean_over_decisions(scored.entropy, scored.decisions).item(), loop.instances
-            )
+            scalars = {
+                "charts/cost": loop.epoch_costs[-1],
+                "charts/gradient_updates": loop.gradient_updates,
+                "charts/skipped_updates": loop.skipped_updates,
+                "charts/scaler_skips": loop.scaler_skips,
+                "charts/instances": loop.instances,
+                "charts/temperature": 1.0,
+                "charts/learning_rate": optimizer.param_groups[0]["lr"],
+                "charts/SPS": loop.instances / loop.wall_time(),
+                "losses/policy_loss": loss.item(),
+                "losses/grad_norm": grad_norm.item(),
+                "losses/advantage_std": advantage.std().item(),
+                "losses/entropy": mean_over_decisions(scored.entropy, scored.decisions).item(),
+            }
+            log_scalars(writer, scalars, loop.instances)
+            log_step_size(writer, scaler, policy.parameters(), before, loop.instances)  # charts/update_norm
             policy.logit_stats.log(writer, loop.instances)  # diagnostics/saturated_positive, _ties, nonfinite_logits
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)

@@ -43,7 +43,7 @@ from common import Encoder, evaluate, generate, index_instances, kool_dataset, m
 from common import tour_cost
 from common import backward_and_clip, build_policy, check_args, finish_run, install_stop_handlers, load_best
 from common import lock_run_folder, minibatch_count, open_writer, parse_args, restore, save_best, save_last, stop_run
-from common import Progress, apply_rl4co, log_step_size, set_lr_and_weight_decay, shard
+from common import Progress, apply_rl4co, log_scalars, log_step_size, set_lr_and_weight_decay, shard
 from common import instances_to, stop_requested, update_is_finite, weights_snapshot
 
 
@@ -260,14 +260,12 @@ if __name__ == "__main__":
     # A resumed run takes the weights, the optimizer, every random state and the loop state from last.pt.
     loop = restore(run, generator, optimizer, scaler, model=policy, critic=critic)
     writer = open_writer(run, args, loop)
-    stop_signals = install_stop_handlers()
+    stop_signals = install_stop_handlers()  # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
 
     def save_checkpoint():  # last.pt: everything a resumed run needs to continue where this one stands
         save_last(
             run, args, loop, generator, optimizer, scaler, writer, model=policy.state_dict(), critic=critic.state_dict()
         )
-
-    # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
 
     for epoch in range(loop.epoch, args.epochs):
         set_lr_and_weight_decay(optimizer, args, epoch)  # the epoch's lr (--lr-milestones), exact on resume
@@ -365,20 +363,22 @@ if __name__ == "__main__":
 
             # LOGGING (the .item() calls sync with the GPU once per batch)
             loop.epoch_costs.append(cost.mean().item())
-            writer.add_scalar("charts/cost", loop.epoch_costs[-1], loop.instances)
-            writer.add_scalar("charts/gradient_updates", loop.gradient_updates, loop.instances)
-            writer.add_scalar("charts/skipped_updates", loop.skipped_updates, loop.instances)
-            writer.add_scalar("charts/scaler_skips", loop.scaler_skips, loop.instances)
-            writer.add_scalar("charts/instances", loop.instances, loop.instances)
-            log_step_size(writer, scaler, parameters, before, loop.instances)  # PPO: actor and critic
-            writer.add_scalar("charts/temperature", 1.0, loop.instances)
-            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], loop.instances)
-            writer.add_scalar("charts/SPS", loop.instances / loop.wall_time(), loop.instances)
-            for key, values in stats.items():  # the mean over all minibatches of the batch
-                writer.add_scalar(f"losses/{key}", torch.stack(values).float().mean().item(), loop.instances)
-            for key in ("approx_kl", "clipfrac"):  # the batch's first update, before any step: the batch-norm effect
-                writer.add_scalar(f"losses/first_{key}", stats[key][0].float().item(), loop.instances)
-            writer.add_scalar("losses/advantage_std", advantage.std().item(), loop.instances)
+            scalars = {
+                "charts/cost": loop.epoch_costs[-1],
+                "charts/gradient_updates": loop.gradient_updates,
+                "charts/skipped_updates": loop.skipped_updates,
+                "charts/scaler_skips": loop.scaler_skips,
+                "charts/instances": loop.instances,
+                "charts/temperature": 1.0,
+                "charts/learning_rate": optimizer.param_groups[0]["lr"],
+                "charts/SPS": loop.instances / loop.wall_time(),
+                # the mean over the batch's minibatches; first_*: its first update, before any step (batch norm)
+                **{f"losses/{key}": torch.stack(values).float().mean().item() for key, values in stats.items()},
+                **{f"losses/first_{key}": stats[key][0].float().item() for key in ("approx_kl", "clipfrac")},
+                "losses/advantage_std": advantage.std().item(),
+            }
+            log_scalars(writer, scalars, loop.instances)
+            log_step_size(writer, scaler, parameters, before, loop.instances)  # charts/update_norm: actor and critic
             policy.logit_stats.log(writer, loop.instances)  # diagnostics/saturated_positive, _ties, nonfinite_logits
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)

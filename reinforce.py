@@ -1,15 +1,13 @@
-"""REINFORCE with a greedy rollout baseline (Kool, van Hoof & Welling, "Attention, Learn to Solve
-Routing Problems!", ICLR 2019), as RL4CO runs it in "Baseline-Free Policy Optimization for Neural
-Combinatorial Optimization".
+"""REINFORCE with a greedy rollout baseline (Kool, van Hoof & Welling, "Attention, Learn to Solve Routing
+Problems!", ICLR 2019), as RL4CO runs it in "Baseline-Free Policy Optimization for Neural Combinatorial Optimization".
 
-One sampled solution per instance; advantage = C_greedy(x) - C(tau), where C_greedy is the cost of a
-frozen copy of the policy decoding greedily. During the first `bl_warmup_epochs` the baseline is
-blended with an exponential moving average of the batch cost (beta 0.8; epoch 0 uses it alone). At
-each epoch end the policy replaces the frozen copy if it is better on a baseline evaluation set by a
-one-sided paired t-test (p < 0.05); the evaluation sets come from a generator of their own, so the
-training instances are those of the other four scripts for the same seed. One gradient update per
-batch. `--rl4co` leaves the policy in eval mode after epoch 0, as RL4CO's rollout baseline does
-(batch-norm statistics frozen; docs/rl4co.md).
+One sampled solution per instance; advantage = C_greedy(x) - C(tau), where C_greedy is the cost of a frozen copy
+of the policy decoding greedily. During the first `bl_warmup_epochs` the baseline is blended with an exponential
+moving average of the batch cost (beta 0.8; epoch 0 uses it alone). At each epoch end the policy replaces the
+frozen copy if it is better on a baseline evaluation set by a one-sided paired t-test (p < 0.05); the evaluation
+sets come from a generator of their own, so the training instances are those of the other four scripts for the
+same seed. One gradient update per batch. `--rl4co` leaves the policy in eval mode after epoch 0, as RL4CO's
+rollout baseline does (batch-norm statistics frozen; docs/rl4co.md).
 
 Usage:
     python reinforce.py --env tsp100 --seed 42
@@ -29,12 +27,11 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from common import Progress, evaluate, generate, index_instances, init_state, instances_to, kool_dataset
-from common import mean_over_decisions, step_state, tour_cost
-from common import backward_and_clip, build_policy, check_args, fail, finish_run, install_stop_handlers, load_best
-from common import lock_run_folder, open_writer, parse_args, restore, save_best, save_last, stop_run, update_is_finite
-from common import apply_rl4co, global_mean, log_step_size, resume_seed, set_generator_state
-from common import set_lr_and_weight_decay, shard, stop_requested, weights_snapshot
+from common import Progress, evaluate, generate, index_instances, init_state, instances_to, kool_dataset, step_state
+from common import mean_over_decisions, tour_cost, backward_and_clip, build_policy, check_args, fail, finish_run
+from common import install_stop_handlers, load_best, lock_run_folder, log_scalars, open_writer, parse_args, restore
+from common import save_best, save_last, stop_run, update_is_finite, apply_rl4co, global_mean, log_step_size
+from common import resume_seed, set_generator_state, set_lr_and_weight_decay, shard, stop_requested, weights_snapshot
 
 
 @dataclass
@@ -161,49 +158,43 @@ def one_sided_paired_ttest(candidate: torch.Tensor, baseline: torch.Tensor):
     return t, 0.5 * math.erfc(-t / math.sqrt(2.0))
 
 
-class BatchNormDrift:
-    """How far the batch-norm layers' running statistics are from the batch they normalize: the mean
-    over layers and channels of |batch mean - running mean| / running std, recorded by forward
-    pre-hooks during the training forward (grad enabled). In train mode batch norm normalizes with
-    the batch's own statistics; in eval mode (--rl4co after epoch 0) with the running ones, which
-    then stop following the policy: this is the drift that leaves uncorrected (diagnostics/bn_drift)."""
+class Diagnostics:
+    """The collapse diagnostics that take more than a line of the loop. bn_drift (`batch`): the mean over batch-norm
+    layers and channels of |batch mean - running mean| / running std in the training forward (pre-hooks, grad
+    enabled); in eval mode (--rl4co after epoch 0) the running statistics stop following the policy. saturated_logits
+    (`epoch`): the share of feasible logits with |tanh| > 0.99 along greedy tours: nothing left for the gradient."""
 
     def __init__(self, policy):
-        self.values = []
-        for module in policy.modules():
-            if isinstance(module, nn.BatchNorm1d):
-                module.register_forward_pre_hook(self.record)
+        self.drift, self.norms = [], [module for module in policy.modules() if isinstance(module, nn.BatchNorm1d)]
+        for norm in self.norms:  # none with instance norm
+            norm.register_forward_pre_hook(self.record_drift)
 
-    def record(self, module, inputs):
+    def record_drift(self, module, inputs):
         if torch.is_grad_enabled():  # the training pass, not sampling, validation or the frozen baseline
             batch_mean = inputs[0].detach().float().mean(0)  # (D,) over the B*n rows
             std = (module.running_var + module.eps).sqrt()
-            self.values.append(((batch_mean - module.running_mean).abs() / std).mean())
+            self.drift.append(((batch_mean - module.running_mean).abs() / std).mean())
 
-    def pop(self) -> float:
-        value = torch.stack(self.values).mean().item() if self.values else 0.0
-        self.values = []
-        return value
+    def batch(self) -> dict:
+        drift = torch.stack(self.drift).mean().item() if self.drift else 0.0
+        self.drift = []
+        return {"diagnostics/bn_drift": drift} if self.norms else {}  # instance norm has no running statistics
 
-
-@torch.no_grad()
-def saturated_logit_share(policy, env, instance) -> float:
-    """Share of the feasible nodes' logits with |tanh| > 0.99 along the policy's greedy tours, in eval
-    mode (a train-mode pass would move batch norm's running statistics): a saturated policy has
-    nothing left for the gradient (diagnostics/saturated_logits)."""
-    was_training = policy.training
-    policy.eval()
-    cache = policy.encode(instance)
-    actions = policy.greedy(instance, cache=cache).actions  # (B, 1, T)
-    state, saturated, feasible = init_state(env, instance, 1), 0, 0
-    for t in range(actions.shape[-1]):
-        at_start = torch.full_like(state.done, t == 0)  # (B, 1)
-        logits = policy.logits(cache, state.first, state.last, state.used, at_start, state.feasible)  # (B, 1, n)
-        saturated += ((logits.abs() > 0.99 * policy.tanh_clipping) & state.feasible).sum()
-        feasible += state.feasible.sum()
-        state = step_state(env, instance, state, actions[..., t])
-    policy.train(was_training)
-    return float(saturated / feasible)
+    @torch.no_grad()
+    def epoch(self, policy, env, instance) -> dict:
+        was_training = policy.training
+        policy.eval()  # a train-mode pass would move batch norm's running statistics
+        cache = policy.encode(instance)
+        actions = policy.greedy(instance, cache=cache).actions  # (B, 1, T)
+        state, saturated, feasible = init_state(env, instance, 1), 0, 0
+        for t in range(actions.shape[-1]):
+            at_start = torch.full_like(state.done, t == 0)  # (B, 1)
+            logits = policy.logits(cache, state.first, state.last, state.used, at_start, state.feasible)  # (B, 1, n)
+            saturated += ((logits.abs() > 0.99 * policy.tanh_clipping) & state.feasible).sum()
+            feasible += state.feasible.sum()
+            state = step_state(env, instance, state, actions[..., t])
+        policy.train(was_training)
+        return {"diagnostics/saturated_logits": float(saturated / feasible)}
 
 
 class RolloutBaseline:
@@ -234,7 +225,7 @@ class RolloutBaseline:
 
     def frozen_copy(self, policy):
         """A copy of the policy in eval mode, without gradients, and without the policy's forward
-        hooks (BatchNormDrift's, which deepcopy would carry over with a copy of its recorder)."""
+        hooks (Diagnostics', which deepcopy would carry over with a copy of its recorder)."""
         frozen = copy.deepcopy(policy).eval().requires_grad_(False)
         frozen.logit_stats = None  # the policy's training-logit counts stay the policy's
         for module in frozen.modules():
@@ -258,12 +249,8 @@ class RolloutBaseline:
         """Compare the policy with the frozen one; replace it if better at p < bl_alpha."""
         candidate = evaluate(policy, self.eval_set, self.args.eval_batch_size, amp_dtype=self.amp_dtype)
         t, p = one_sided_paired_ttest(candidate, self.eval_costs)
-        info = {
-            "candidate_cost": candidate.mean().item(),
-            "baseline_cost": self.eval_costs.mean().item(),
-            "p_value": p,
-            "updated": float(t < 0 and p < self.args.bl_alpha),
-        }
+        info = {"candidate_cost": candidate.mean().item(), "baseline_cost": self.eval_costs.mean().item(), "p_value": p}
+        info["updated"] = float(t < 0 and p < self.args.bl_alpha)
         if info["updated"]:
             self.update(policy)
         return info
@@ -314,7 +301,7 @@ if __name__ == "__main__":
     if args.compile:
         policy.encoder.compile()  # in place: checkpoints keep the plain parameter names
     optimizer = torch.optim.Adam(policy.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    drift = BatchNormDrift(policy) if args.normalization == "batch" else None  # diagnostics of the collapse
+    diagnostics = Diagnostics(policy)  # of a collapse (results/tsp100_collapse)
     # fp16 needs loss scaling against gradient underflow; bf16 and fp32 do not.
     scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype == torch.float16)
     autocast = lambda: torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None)  # noqa: E731
@@ -324,22 +311,11 @@ if __name__ == "__main__":
     # A resumed run takes the weights, the optimizer, every random state and the loop state from last.pt.
     loop = restore(run, generator, optimizer, scaler, model=policy)
     writer = open_writer(run, args, loop)
-    stop_signals = install_stop_handlers()
+    stop_signals = install_stop_handlers()  # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
 
     def save_checkpoint():  # last.pt: everything a resumed run needs to continue where this one stands
-        save_last(
-            run,
-            args,
-            loop,
-            generator,
-            optimizer,
-            scaler,
-            writer,
-            model=policy.state_dict(),
-            baseline=baseline.state_dict(),
-        )
-
-    # Ctrl-C / SIGTERM: stop after the batch with last.pt saved
+        parts = {"model": policy.state_dict(), "baseline": baseline.state_dict()}
+        save_last(run, args, loop, generator, optimizer, scaler, writer, **parts)
 
     for epoch in range(loop.epoch, args.epochs):
         set_lr_and_weight_decay(optimizer, args, epoch)  # the epoch's lr (--lr-milestones), exact on resume
@@ -382,26 +358,26 @@ if __name__ == "__main__":
 
             # LOGGING (the .item() calls sync with the GPU once per batch)
             loop.epoch_costs.append(cost.mean().item())
-            writer.add_scalar("charts/cost", loop.epoch_costs[-1], loop.instances)
-            writer.add_scalar("charts/gradient_updates", loop.gradient_updates, loop.instances)
-            writer.add_scalar("charts/skipped_updates", loop.skipped_updates, loop.instances)
-            writer.add_scalar("charts/scaler_skips", loop.scaler_skips, loop.instances)
-            writer.add_scalar("charts/instances", loop.instances, loop.instances)
-            log_step_size(writer, scaler, policy.parameters(), before, loop.instances)
-            writer.add_scalar("charts/temperature", 1.0, loop.instances)
-            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], loop.instances)
-            writer.add_scalar("charts/SPS", loop.instances / loop.wall_time(), loop.instances)
-            writer.add_scalar("losses/policy_loss", loss.item(), loop.instances)
-            writer.add_scalar("losses/grad_norm", grad_norm.item(), loop.instances)
-            writer.add_scalar("losses/advantage_std", advantage.std().item() if batch_size > 1 else 0.0, loop.instances)
-            # DIAGNOSTICS of a collapse: the baseline against the samples, advantages, batch-norm drift
-            writer.add_scalar("diagnostics/baseline_cost", baseline_cost.mean().item(), loop.instances)
-            writer.add_scalar("diagnostics/positive_advantages", (advantage > 0).float().mean().item(), loop.instances)
-            if drift is not None:
-                writer.add_scalar("diagnostics/bn_drift", drift.pop(), loop.instances)
-            writer.add_scalar(
-                "losses/entropy", mean_over_decisions(scored.entropy, scored.decisions).item(), loop.instances
-            )
+            scalars = {
+                "charts/cost": loop.epoch_costs[-1],
+                "charts/gradient_updates": loop.gradient_updates,
+                "charts/skipped_updates": loop.skipped_updates,
+                "charts/scaler_skips": loop.scaler_skips,
+                "charts/instances": loop.instances,
+                "charts/temperature": 1.0,
+                "charts/learning_rate": optimizer.param_groups[0]["lr"],
+                "charts/SPS": loop.instances / loop.wall_time(),
+                "losses/policy_loss": loss.item(),
+                "losses/grad_norm": grad_norm.item(),
+                "losses/advantage_std": advantage.std().item() if batch_size > 1 else 0.0,
+                "losses/entropy": mean_over_decisions(scored.entropy, scored.decisions).item(),
+                # DIAGNOSTICS of a collapse: the baseline against the samples, advantages, batch-norm drift
+                "diagnostics/baseline_cost": baseline_cost.mean().item(),
+                "diagnostics/positive_advantages": (advantage > 0).float().mean().item(),
+                **diagnostics.batch(),
+            }
+            log_scalars(writer, scalars, loop.instances)
+            log_step_size(writer, scaler, policy.parameters(), before, loop.instances)  # charts/update_norm
             policy.logit_stats.log(writer, loop.instances)  # diagnostics/saturated_positive, _ties, nonfinite_logits
             # after the .item() syncs above, so on a GPU this is the batch's real time
             writer.add_scalar("charts/batch_time_ms", 1000 * (time.time() - batch_start), loop.instances)
@@ -419,14 +395,9 @@ if __name__ == "__main__":
         writer.add_scalar("val/cost", val_cost, epoch)
         writer.add_scalar("val/cost_vs_updates", val_cost, loop.gradient_updates)
         bl_info = baseline.epoch_callback(policy)
-        diagnostic_set = index_instances(val_set, slice(0, 256))
-        writer.add_scalar(
-            "diagnostics/saturated_logits",
-            saturated_logit_share(policy, env, instances_to(diagnostic_set, device)),
-            epoch,
-        )
-        for key, value in bl_info.items():
-            writer.add_scalar(f"baseline/{key}", value, epoch)
+        diagnostic_set = instances_to(index_instances(val_set, slice(0, 256)), device)
+        log_scalars(writer, diagnostics.epoch(policy, env, diagnostic_set), epoch)  # diagnostics/saturated_logits
+        log_scalars(writer, {f"baseline/{key}": value for key, value in bl_info.items()}, epoch)
         writer.add_scalar("charts/wall_time_s", loop.wall_time(), epoch)  # x-axis of cost vs time
         if val_cost < loop.best_val_cost:
             loop.best_val_cost, loop.best_epoch = val_cost, epoch
@@ -436,8 +407,8 @@ if __name__ == "__main__":
         save_checkpoint()  # the epoch's last act
         print(
             f"epoch {epoch}: train cost {train_cost:.4f}, val cost {val_cost:.4f} (best {loop.best_val_cost:.4f} "
-            f"@ {loop.best_epoch}), baseline "
-            f"{'updated' if bl_info['updated'] else 'kept'} (p={bl_info['p_value']:.3g}), {loop.gradient_updates} updates, "
+            f"@ {loop.best_epoch}), baseline {'updated' if bl_info['updated'] else 'kept'} "
+            f"(p={bl_info['p_value']:.3g}), {loop.gradient_updates} updates, "
             f"{1000 * train_time / max(1, args.num_batches_per_epoch - first_batch):.0f} ms/batch, "
             f"epoch {time.time() - epoch_start:.1f}s",
             flush=True,

@@ -17,7 +17,7 @@ import os
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from common import ArgumentParser
+from benchmarks.cli import ArgumentParser
 
 
 def epoch_curves(run_path):

@@ -43,6 +43,8 @@ except ModuleNotFoundError as missing:  # `python benchmarks/evaluate.py`: the r
     sys.exit(2)
 import torch
 
+from benchmarks.checkpoints import load_policy
+from benchmarks.cli import ArgumentParser
 from benchmarks.solve import (
     MODES,
     best_solutions,
@@ -52,13 +54,11 @@ from benchmarks.solve import (
     trajectories_per_instance,
 )
 from common import (
-    ArgumentParser,
     AttentionModel,
     Progress,
     index_instances,
     instances_to,
     kool_dataset,
-    load_policy,
     machine_info,
     make_env,
     resolve_device,

@@ -29,8 +29,9 @@ import time
 
 import torch
 
+from benchmarks.cli import ArgumentParser
 from benchmarks.throughput import UPDATES_PER_BATCH, run_with_timeout, time_script, training_rates
-from common import ArgumentParser, machine_info, write_atomic
+from common import machine_info, write_atomic
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

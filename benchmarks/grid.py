@@ -51,7 +51,8 @@ from typing import NamedTuple
 
 import torch
 
-from common import ArgumentParser, run_folder_holder
+from benchmarks.checkpoints import run_folder_holder
+from benchmarks.cli import ArgumentParser
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ALGOS = ["reinforce", "pomo", "grpo", "p3o", "ppo"]

@@ -15,7 +15,9 @@ import argparse
 import torch
 
 import common
-from common import ArgumentParser, bf16_emulation_note, kool_dataset, load_policy, machine_info, make_env
+from benchmarks.checkpoints import load_policy
+from benchmarks.cli import ArgumentParser
+from common import bf16_emulation_note, kool_dataset, machine_info, make_env
 
 
 def main():

@@ -24,8 +24,7 @@ import tempfile
 import torch
 
 import common
-
-from common import ArgumentParser
+from benchmarks.cli import ArgumentParser
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -40,14 +39,7 @@ def sampled_and_updated_log_likelihoods(script: str, run_dir: str, *flags: str) 
         return instance["locs"][b].cpu().numpy().tobytes(), tuple(actions[b, m].tolist())
 
     def recording_decode(
-        self,
-        instance,
-        cache,
-        decode_type="sample",
-        num_traj=1,
-        multistart=False,
-        temperature=1.0,
-        need_log_likelihood=True,
+        self, instance, cache, decode_type, num_traj=1, multistart=False, temperature=1.0, need_log_likelihood=True
     ):
         # The sampler's own step-by-step log-likelihood, even where the script did not ask for it:
         # computing it draws no random numbers, so the actions are the ones the script gets.

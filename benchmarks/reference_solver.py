@@ -22,7 +22,8 @@ import time
 import numpy as np
 import torch
 
-from common import ArgumentParser, check_tours, kool_dataset, make_env, tour_cost, write_atomic
+from benchmarks.cli import ArgumentParser
+from common import check_tours, kool_dataset, make_env, tour_cost, write_atomic
 
 ELKAI_SCALE = 1e6  # elkai works on integer distances
 

@@ -34,7 +34,9 @@ from collections import defaultdict
 
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from common import ArgumentParser, run_folder_holder, write_atomic
+from benchmarks.checkpoints import run_folder_holder
+from benchmarks.cli import ArgumentParser
+from common import write_atomic
 
 ORDER = ["grpo", "p3o", "pomo", "reinforce", "ppo"]
 # "Baseline-Free Policy Optimization for NCO", Table 1 (mean, std over 2 seeds, 100 epochs, 10K greedy).

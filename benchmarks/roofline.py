@@ -17,7 +17,8 @@ import time
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from common import ArgumentParser, AttentionModel, generate, machine_info, make_env, tour_cost
+from benchmarks.cli import ArgumentParser
+from common import AttentionModel, generate, machine_info, make_env, tour_cost
 
 
 def batch_step(policy, frozen, env, instance, amp_dtype):

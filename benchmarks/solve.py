@@ -61,6 +61,8 @@ import numpy as np
 import torch
 
 from benchmarks.beam import beam_search
+from benchmarks.checkpoints import load_policy
+from benchmarks.cli import ArgumentParser
 from benchmarks.instances import (
     read_instances,
     read_sol,
@@ -72,8 +74,7 @@ from benchmarks.instances import (
     write_sol,
     write_tour,
 )
-from common import ArgumentParser, AttentionModel, Progress, check_tours, dihedral8, load_policy, resolve_device
-from common import machine_info, tour_cost
+from common import AttentionModel, Progress, check_tours, dihedral8, machine_info, resolve_device, tour_cost
 
 MODES = ["greedy", "multistart", "aug", "aug_multistart", "sample", "beam", "aug_beam"]
 

@@ -13,7 +13,8 @@ import time
 
 import torch
 
-from common import ArgumentParser, AttentionModel, evaluate, generate, kool_dataset, machine_info, make_env, tour_cost
+from benchmarks.cli import ArgumentParser
+from common import AttentionModel, evaluate, generate, kool_dataset, machine_info, make_env, tour_cost
 
 
 def main():

@@ -31,8 +31,8 @@ import time
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from benchmarks.cli import ArgumentParser
 from common import (
-    ArgumentParser,
     AttentionModel,
     evaluate,
     fail,

@@ -45,7 +45,8 @@ import time
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from common import ArgumentParser, AttentionModel, evaluate, generate, machine_info, make_env
+from benchmarks.cli import ArgumentParser
+from common import AttentionModel, evaluate, generate, machine_info, make_env
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PPO_EPOCHS, PPO_MINIBATCH_FRACTION = 2, 0.25  # both PPOs: K = 2 inner epochs over quarter-batch minibatches

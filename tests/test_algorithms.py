@@ -61,8 +61,9 @@ SHARED_BLOCKS = [
     ("writer = open_writer(run, args, loop)", "stop_signals = install_stop_handlers()"),
     ("for batch_idx in range(first_batch", "batch_size = min("),
     ("scaler.step(optimizer)", "scaler.update()"),
-    ("# LOGGING (the .item() calls", 'writer.add_scalar("charts/instances"'),
-    ('writer.add_scalar("charts/learning_rate"', 'writer.add_scalar("charts/SPS"'),
+    ("# LOGGING (the .item() calls", '"charts/instances": loop.instances,'),
+    ('"charts/learning_rate": optimizer', '"charts/SPS": loop.instances'),
+    ("log_scalars(writer, scalars, loop.instances)", "log_scalars(writer, scalars, loop.instances)"),
     ("# after the .item() syncs above", "loop.epoch, loop.batch = epoch, batch_idx + 1"),
     ("train_time = time.time() - epoch_start", "torch.cuda.max_memory_allocated"),
     ('writer.add_scalar("val/cost", val_cost, epoch)', 'writer.add_scalar("val/cost_vs_updates"'),
@@ -415,7 +416,7 @@ def test_pomo_with_every_node_as_a_start(tmp_path, env):
 
 
 def test_pomo_rl4co_takes_rl4cos_pomo_defaults_and_the_papers_four_starts(tmp_path):
-    from common import load_policy
+    from benchmarks.checkpoints import load_policy
 
     _, run_path = run_in_process("pomo.py", tmp_path, "--env", "tsp10", *TINY, "--rl4co")
     result, _, best, _ = read_run(run_path)

@@ -14,6 +14,7 @@ import torch
 import common
 from benchmarks import evaluate as evaluate_module
 from benchmarks import solve as solve_module
+from benchmarks.checkpoints import load_policy
 from benchmarks.instances import (
     FileInstance,
     InstanceError,
@@ -28,7 +29,7 @@ from benchmarks.instances import (
     write_tour,
     write_tsplib,
 )
-from common import check_instance, check_tours, evaluate, init_state, kool_dataset, load_policy, make_env, step_state
+from common import check_instance, check_tours, evaluate, init_state, kool_dataset, make_env, step_state
 from tests.helpers import ROOT
 from tests.test_use import DATA, OPTIMA, run_tool, save_checkpoint
 

@@ -289,7 +289,6 @@ GENERATED = {
 NOT_EMBEDDED = {  # generated and checked, but only linked from the docs
     "results/tsp100_collapse/paper_size/ablations.md",  # 219 lines of per-5-batch rows
     "results/large_n/table.md",  # 75 lines: the docs hold its gaps against n (gaps.md) and link the rest
-    "results/rl4co_tsp100/table.md",  # RL4CO's own run is still in its first epoch
 }
 BLOCK = re.compile(r"^<!-- BEGIN (\S+) -->\n(.*?)^<!-- END -->$", flags=re.S | re.M)  # whole lines, not `quoted`
 # run as `python <script>` (or `python -m <module>`) is, from the repository root, but as if matplotlib

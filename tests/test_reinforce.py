@@ -8,15 +8,8 @@ import torch
 import common
 from common import AttentionModel, generate, make_env
 from helpers import RESULT_KEYS, SHARED_TB_KEYS, TINY, read_run, run_in_process
-from reinforce import (
-    Args,
-    BatchNormDrift,
-    RolloutBaseline,
-    exponential_baseline,
-    one_sided_paired_ttest,
-    reinforce_loss,
-)
-from reinforce import saturated_logit_share, warmup_alpha
+from reinforce import Args, Diagnostics, RolloutBaseline, exponential_baseline, one_sided_paired_ttest, reinforce_loss
+from reinforce import warmup_alpha
 
 
 def test_reinforce_loss_on_hand_made_numbers():
@@ -182,23 +175,26 @@ def test_the_baseline_evaluation_set_does_not_consume_the_training_generator(tmp
 def test_batch_norm_drift_measures_running_statistics_against_the_batch():
     torch.manual_seed(0)
     policy = AttentionModel(make_env("tsp10"), embed_dim=16, n_layers=1, n_heads=4)
-    drift = BatchNormDrift(policy)
+    diagnostics = Diagnostics(policy)
     norm = policy.encoder.layers[0].norm1.norm  # running mean 0, var 1 at the start
     norm(torch.randn(4096, 16) + 3.0)  # grad enabled: recorded, the batch mean is 3 running stds away
-    assert drift.pop() == pytest.approx(3.0, abs=0.1) and drift.values == []
+    assert diagnostics.batch()["diagnostics/bn_drift"] == pytest.approx(3.0, abs=0.1) and diagnostics.drift == []
     with torch.no_grad():
         norm(torch.randn(64, 16))  # sampling and evaluation passes are not recorded
-    assert drift.pop() == 0.0
+    assert diagnostics.batch() == {"diagnostics/bn_drift": 0.0}
+    instance_norm = AttentionModel(make_env("tsp10"), embed_dim=16, n_layers=1, n_heads=4, normalization="instance")
+    assert Diagnostics(instance_norm).batch() == {}  # no running statistics to drift
     frozen = RolloutBaseline.frozen_copy(None, policy)  # the rollout baseline's copy records nothing
     assert all(not m._forward_pre_hooks for m in frozen.modules()) and norm._forward_pre_hooks
 
 
-def test_saturated_logit_share_counts_feasible_logits_at_the_clip():
+def test_saturated_logits_count_feasible_logits_at_the_clip():
     torch.manual_seed(0)
     env = make_env("tsp10")
     policy = AttentionModel(env, embed_dim=16, n_layers=1, n_heads=4, tanh_clipping=10.0)
     instance = generate(env, 8, "cpu", torch.Generator().manual_seed(0))
-    assert saturated_logit_share(policy, env, instance) < 0.05  # untrained: small logits
+    diagnostics = Diagnostics(policy)
+    assert diagnostics.epoch(policy, env, instance)["diagnostics/saturated_logits"] < 0.05  # untrained: small logits
     with torch.no_grad():  # huge glimpses: tanh at +-1 on (nearly) every node
         policy.project_out.weight.mul_(1e6)
-    assert saturated_logit_share(policy, env, instance) > 0.9 and policy.training
+    assert diagnostics.epoch(policy, env, instance)["diagnostics/saturated_logits"] > 0.9 and policy.training

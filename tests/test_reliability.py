@@ -17,6 +17,7 @@ import pytest
 import torch
 
 import common
+from benchmarks.checkpoints import run_folder_holder
 from helpers import CEILING_S, ROOT, TINY, exit_in_process, hold_lock, read_run, run_in_process, run_script
 
 SCRIPTS = ["reinforce.py", "pomo.py", "grpo.py", "p3o.py", "ppo.py"]
@@ -738,7 +739,7 @@ def test_one_process_per_run_folder_and_a_killed_holder_does_not_block(tmp_path,
     shutil.copytree(finished_runs["grpo.py"], folder)
     holder = hold_lock(folder)
     try:
-        assert common.run_folder_holder(folder) == str(holder.pid)
+        assert run_folder_holder(folder) == str(holder.pid)
         code, stderr = exit_in_process("grpo.py", "--resume", folder, "--epochs", "3")
         assert code == 2 and f"run folder {folder} is in use by process {holder.pid}" in stderr, stderr
         assert len(stderr.strip().splitlines()) == 1
@@ -747,7 +748,7 @@ def test_one_process_per_run_folder_and_a_killed_holder_does_not_block(tmp_path,
     finally:
         holder.kill()  # SIGKILL: the kernel drops its flock
         holder.wait()
-    assert common.run_folder_holder(folder) is None
+    assert run_folder_holder(folder) is None
     run_in_process("grpo.py", tmp_path, "--resume", folder, "--epochs", "3")
     assert json.load(open(os.path.join(folder, "result.json")))["args"]["epochs"] == 3
-    assert common.run_folder_holder(folder) is None  # released at the end of the run
+    assert run_folder_holder(folder) is None  # released at the end of the run

@@ -10,7 +10,8 @@ import torch
 
 from benchmarks import solve as solve_module
 from benchmarks.beam import beam_search, top_k_lowest_index_first
-from common import check_tours, generate, kool_dataset, load_policy, make_env
+from benchmarks.checkpoints import load_policy
+from common import check_tours, generate, kool_dataset, make_env
 from tests.helpers import ROOT
 from tests.test_use import DATA, save_checkpoint
 

@@ -18,6 +18,7 @@ import torch
 import common
 from benchmarks import evaluate as evaluate_module
 from benchmarks import solve as solve_module
+from benchmarks.checkpoints import load_policy
 from benchmarks.instances import (
     FileInstance,
     InstanceError,
@@ -30,7 +31,7 @@ from benchmarks.instances import (
     write_pickle,
     write_tsplib,
 )
-from common import AttentionModel, Progress, check_tours, load_policy, make_env, tour_cost
+from common import AttentionModel, Progress, check_tours, make_env, tour_cost
 from tests.helpers import ROOT, TINY, exit_in_process, run_in_process
 
 DATA = os.path.join(ROOT, "data")

@@ -26,8 +26,9 @@ import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)
+from benchmarks.checkpoints import load_policy  # noqa: E402
 from benchmarks.evaluate import peak_memory_mib  # noqa: E402
-from common import generate, load_policy, machine_info, make_env  # noqa: E402
+from common import generate, machine_info, make_env  # noqa: E402
 
 CHECKPOINT = os.path.join(ROOT, "checkpoints", "tsp50", "best.pt")
 OUT = os.path.join(ROOT, "results", "large_n", "limits.jsonl")

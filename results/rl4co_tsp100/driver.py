@@ -39,7 +39,8 @@ from tensordict import TensorDict
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)  # the script runs from results/; common.py is at the root (as in results/large_n)
-from common import ArgumentParser, check_args, fail, install_stop_handlers, kool_dataset, make_env  # noqa: E402
+from benchmarks.cli import ArgumentParser  # noqa: E402
+from common import check_args, fail, install_stop_handlers, kool_dataset, make_env  # noqa: E402
 from common import save_atomic, write_atomic  # noqa: E402
 
 STATE = "state.pt"

@@ -24,6 +24,7 @@ COLLAPSE = os.path.join(HERE, "..", "tsp100_collapse", "runs")
 EPOCH_SIZE = 100_000  # our runs' training instances per epoch (the paper's, and driver.py's default)
 RUNS = [  # (label, folder): a folder with epochs.jsonl is RL4CO's, one with event files ours
     ("RL4CO 0.7.0, fp32, seed 42", os.path.join(HERE, "runs", "seed42")),
+    ("ours --rl4co, fp32, seed 42", os.path.join(COLLAPSE, "rl4co_fp32")),
     ("ours --rl4co, fp16, seed 42", os.path.join(COLLAPSE, "rl4co_fp16")),
 ]
 

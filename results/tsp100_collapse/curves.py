@@ -27,6 +27,7 @@ EPOCH_SIZE, QUARTER_EPOCH_SIZE = 100_000, 25_600  # training instances per epoch
 RUNS = {  # run folder: (label, instances per epoch); the quarter-size reruns are in the table, not the figure
     "rl4co_fp16": ("(a) --rl4co, fp16", EPOCH_SIZE),
     "textbook_fp32": ("(b) textbook, fp32", EPOCH_SIZE),
+    "rl4co_fp32": ("(c) --rl4co, fp32", EPOCH_SIZE),
     "ablate_train_mode_fp16": ("(a) from epoch 0, train mode", EPOCH_SIZE),
     "ablate_eval_mode_fp32": ("(a) from epoch 0, fp32", EPOCH_SIZE),
     "ablate_blend_baseline": ("(a) from epoch 0, --bl-warmup-epochs 2", EPOCH_SIZE),

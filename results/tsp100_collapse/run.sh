@@ -11,18 +11,22 @@
 #   train_mode_fp16: --no-rl4co-eval-mode (fp16): with (a), the pair that tests "eval mode, then ahead";
 #   fp16_logits_fp32: --rl4co-fp16-logits --dtype fp32: RL4CO's fp16 pointer logits, fp32 elsewhere;
 #   fp32_control: --dtype fp32, the same state without the flag: fp16_logits_fp32's control.
+# From scratch, beside RL4CO's own CPU run (results/rl4co_tsp100, float32):
+#   rl4co_fp32: --rl4co in fp32, seed 42 (eval mode starts at epoch 1: on one thread, as (b) ran, its epoch 0
+#   is (b)'s batch for batch).
 # Then: python results/tsp100_collapse/curves.py > results/tsp100_collapse/paper_size/epochs.md   # and the figure
 # To rerun a finished run from scratch, move its folder away; to redo its epochs 1-3, delete its result.json.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-name=${1:?which run: rl4co_fp16 or textbook_fp32}
+name=${1:?which run: rl4co_fp16, textbook_fp32, rl4co_fp32, train_mode_fp16, fp16_logits_fp32 or fp32_control}
 case $name in
   rl4co_fp16) flags=(--rl4co --device cpu --dtype fp16); export CPU_AUTOCAST_FOR_TESTS=1 ;;
   textbook_fp32) flags=(--device cpu --dtype fp32) ;;
+  rl4co_fp32) flags=(--rl4co --device cpu --dtype fp32) ;;
   train_mode_fp16) flags=(--no-rl4co-eval-mode); export CPU_AUTOCAST_FOR_TESTS=1 ;;
   fp16_logits_fp32) flags=(--rl4co-fp16-logits --dtype fp32) ;;
   fp32_control) flags=(--dtype fp32) ;;
-  *) echo "unknown run $name: expected rl4co_fp16, textbook_fp32, train_mode_fp16, fp16_logits_fp32 or fp32_control" >&2; exit 2 ;;
+  *) echo "unknown run $name: expected rl4co_fp16, textbook_fp32, rl4co_fp32, train_mode_fp16, fp16_logits_fp32 or fp32_control" >&2; exit 2 ;;
 esac
 root=results/tsp100_collapse/runs/$name
 for done in "$root"/tsp100__*/result.json; do
