@@ -318,9 +318,9 @@ def machines(runs):
     """Where the runs' times come from (result.json's `machine`), in words: one machine and thread count,
     or a warning that the times compare runs made on different ones."""
     seen = {(m.get("cpu"), m.get("gpu"), m.get("threads")) for m in (r.get("machine") or {} for r in runs)}
-    if len(seen) != 1 or None in next(iter(seen))[::2]:
+    (cpu, gpu, threads), *others = seen
+    if others or cpu is None or threads is None:
         return "on more than one machine or thread count (or not recorded): compare them with care"
-    cpu, gpu, threads = next(iter(seen))
     return f"on {gpu or cpu}, {threads} thread(s) per run"
 
 
